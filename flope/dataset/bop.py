@@ -1,0 +1,316 @@
+"""BOP-format RGB-D datasets of a plant scene, with every flower's pose in every view.
+
+Layout (one BOP "scene" per rendered dataset; every flower is BOP object ``obj_id = 1`` and
+carries its own ``flower_id``)::
+
+    OUT/flope_dataset.json   flope's plan: format, parameters, seed, poses (for resume)
+    OUT/camera.json          BOP camera: cx cy fx fy width height depth_scale
+    OUT/models_info.json     {"1": {"diameter": mm, ...}}
+    OUT/synth/000000/rgb/{im:06d}.jpg                 RGB, JPEG quality 95
+    OUT/synth/000000/depth/{im:06d}.png               uint16 z-depth; mm = value × depth_scale
+    OUT/synth/000000/mask_visib/{im:06d}_{gt:06d}.png visible mask of ground truth #gt (0/255)
+    OUT/synth/000000/flower_id/{im:06d}.png           uint16 instance map: flower id + 1, 0 = none
+    OUT/synth/000000/scene_camera.json   cam_K, depth_scale, cam_R_w2c, cam_t_w2c (mm)
+    OUT/synth/000000/scene_gt.json       obj_id, flower_id, cam_R_m2c, cam_t_m2c (mm)
+    OUT/synth/000000/scene_gt_info.json  bbox_obj, bbox_visib, px_count_all, px_count_visib, visib_fract
+
+BOP conventions: rotations row-major 9-lists, translations in **millimetres**, bboxes
+``[x, y, w, h]`` in pixels; ``cam_R_w2c, cam_t_w2c`` map world to camera (``camera_from_world``).
+The model frame of a flower is its annotated flower frame (origin at its centre, z = facing).
+The depth images are the simulated D405's z-depth; the clean rendered depth is not stored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import FormatError
+from ..geometry.rotations import invert_rigid
+from ..io_utils import atomic_path, read_json, write_json_atomic
+from ..views.depth_sensor import depth_from_uint16, depth_to_uint16
+
+DATASET_FORMAT = "flope.bop/1"
+SPLIT = "synth"
+SCENE_ID = 0
+OBJ_ID = 1
+
+
+def scene_dir(root: Path) -> Path:
+    return Path(root) / SPLIT / f"{SCENE_ID:06d}"
+
+
+# ----------------------------------------------------------------------------- image I/O
+def write_rgb_jpg(path: Path, rgb_u8: np.ndarray, quality: int = 95) -> None:
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]):
+            raise OSError(f"{path}: could not write JPEG")
+
+
+def write_png(path: Path, img: np.ndarray, compression: int = 1) -> None:
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
+            raise OSError(f"{path}: could not write PNG")
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FormatError(path, "<image>", "missing or unreadable image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_png_u16(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FormatError(path, "<image>", "missing or unreadable image")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise FormatError(path, "<image>", f"expected a single-channel uint16 PNG, got {img.dtype} {img.shape}")
+    return img
+
+
+# ----------------------------------------------------------------------------- ground truth
+def _bbox_xywh(mask: np.ndarray) -> list[int]:
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return [-1, -1, 0, 0]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def flower_disc_bbox(K: np.ndarray, R_camera_flower: np.ndarray, t_camera_flower_m: np.ndarray,
+                     radius_m: float, width: int, height: int) -> list[int]:
+    """BOP ``bbox_obj``: the box of the projected flower disc (radius ``radius_m`` in the
+    flower's xy plane), clipped to the image; ``[-1, -1, 0, 0]`` when behind the camera."""
+    a = np.linspace(0, 2 * np.pi, 33)[:-1]
+    pts_f = np.stack([radius_m * np.cos(a), radius_m * np.sin(a), np.zeros_like(a)], 1)
+    pts_f = np.vstack([pts_f, [[0, 0, 0]]])
+    pc = pts_f @ R_camera_flower.T + t_camera_flower_m
+    if np.any(pc[:, 2] <= 1e-4):
+        return [-1, -1, 0, 0]
+    uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    x0, y0 = np.clip(np.floor(uv.min(0)), 0, [width - 1, height - 1]).astype(int)
+    x1, y1 = np.clip(np.ceil(uv.max(0)), 0, [width - 1, height - 1]).astype(int)
+    if x1 <= x0 or y1 <= y0:
+        return [-1, -1, 0, 0]
+    return [int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)]
+
+
+def view_ground_truth(flowers, world_from_camera: np.ndarray, K: np.ndarray, width: int, height: int,
+                      flower_id_map: np.ndarray, px_count_all: dict[int, int]) -> list[dict]:
+    """Per-flower BOP records (scene_gt entry merged with scene_gt_info entry) for one view.
+
+    A flower is listed when its centre is in front of the camera and either some of its
+    pixels are visible or its centre projects inside the image. ``px_count_all`` maps flower
+    id -> pixel count of the flower rendered alone (unoccluded).
+    """
+    camera_from_world = invert_rigid(world_from_camera)
+    Rcw, tcw = camera_from_world[:3, :3], camera_from_world[:3, 3]
+    ids, counts = np.unique(flower_id_map[flower_id_map >= 0], return_counts=True)
+    visible = dict(zip(ids.tolist(), counts.tolist()))
+    out = []
+    for f in flowers:
+        R_cf = Rcw @ f.R_world_flower
+        t_cf = Rcw @ f.position_world + tcw
+        if t_cf[2] <= 0.01:
+            continue
+        u = K[0, 0] * t_cf[0] / t_cf[2] + K[0, 2]
+        v = K[1, 1] * t_cf[1] / t_cf[2] + K[1, 2]
+        inside = (-0.5 <= u < width - 0.5) and (-0.5 <= v < height - 0.5)
+        n_vis = int(visible.get(f.id, 0))
+        if n_vis == 0 and not inside:
+            continue
+        n_all = int(max(px_count_all.get(f.id, 0), n_vis))
+        mask = flower_id_map == f.id
+        out.append({
+            "obj_id": OBJ_ID, "flower_id": int(f.id),
+            "cam_R_m2c": [float(x) for x in R_cf.reshape(-1)],
+            "cam_t_m2c": [float(x) * 1000.0 for x in t_cf],
+            "bbox_obj": flower_disc_bbox(K, R_cf, t_cf, f.radius, width, height),
+            "bbox_visib": _bbox_xywh(mask) if n_vis else [-1, -1, 0, 0],
+            "px_count_all": n_all, "px_count_visib": n_vis,
+            "visib_fract": float(n_vis / n_all) if n_all else 0.0,
+        })
+    return out
+
+
+# ----------------------------------------------------------------------------- writer
+def write_view_files(root: Path, im_id: int, rgb_u8: np.ndarray, depth_measured_m: np.ndarray,
+                     flower_id_map: np.ndarray, gts: list[dict], depth_scale_mm: float) -> None:
+    """Write one view's images (atomically, each file)."""
+    sd = scene_dir(root)
+    write_rgb_jpg(sd / "rgb" / f"{im_id:06d}.jpg", rgb_u8)
+    write_png(sd / "depth" / f"{im_id:06d}.png", depth_to_uint16(depth_measured_m, depth_scale_mm))
+    ids_u16 = np.where(flower_id_map >= 0, flower_id_map + 1, 0).astype(np.uint16)
+    write_png(sd / "flower_id" / f"{im_id:06d}.png", ids_u16)
+    for gt_idx, g in enumerate(gts):
+        m = (flower_id_map == g["flower_id"]).astype(np.uint8) * 255
+        write_png(sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", m, compression=3)
+
+
+def camera_record(K: np.ndarray, world_from_camera: np.ndarray, depth_scale_mm: float) -> dict:
+    cfw = invert_rigid(world_from_camera)
+    return {"cam_K": [float(x) for x in K.reshape(-1)], "depth_scale": float(depth_scale_mm),
+            "cam_R_w2c": [float(x) for x in cfw[:3, :3].reshape(-1)],
+            "cam_t_w2c": [float(x) * 1000.0 for x in cfw[:3, 3]]}
+
+
+GT_KEYS = ("obj_id", "flower_id", "cam_R_m2c", "cam_t_m2c")
+INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract")
+
+
+def merge_parts(root: Path, im_ids: list[int], parts: dict[int, dict]) -> None:
+    """Write scene_camera.json, scene_gt.json and scene_gt_info.json from per-view parts."""
+    sd = scene_dir(root)
+    cams, gts, infos = {}, {}, {}
+    for im in im_ids:
+        p = parts[im]
+        cams[str(im)] = p["camera"]
+        gts[str(im)] = [{k: g[k] for k in GT_KEYS} for g in p["gts"]]
+        infos[str(im)] = [{k: g[k] for k in INFO_KEYS} for g in p["gts"]]
+    write_json_atomic(sd / "scene_camera.json", cams, indent=None)
+    write_json_atomic(sd / "scene_gt.json", gts, indent=None)
+    write_json_atomic(sd / "scene_gt_info.json", infos, indent=None)
+
+
+# ----------------------------------------------------------------------------- reader
+@dataclass
+class GtFlower:
+    """One flower's ground truth in one view (metres, OpenCV camera frame)."""
+
+    flower_id: int
+    R_camera_flower: np.ndarray
+    t_camera_flower_m: np.ndarray
+    bbox_obj: tuple[int, int, int, int]
+    bbox_visib: tuple[int, int, int, int]
+    px_count_all: int
+    px_count_visib: int
+    visib_fract: float
+    center_px: np.ndarray
+    _mask_path: Path | None = None
+    _id_map: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def mask_visib(self) -> np.ndarray:
+        if self._id_map is not None:
+            return self._id_map == self.flower_id
+        m = cv2.imread(str(self._mask_path), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise FormatError(self._mask_path, "<image>", "missing or unreadable mask")
+        return m > 127
+
+
+@dataclass
+class View:
+    im_id: int
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    K: np.ndarray
+    world_from_camera: np.ndarray
+    flower_id_map: np.ndarray
+    gts: list[GtFlower]
+
+    @property
+    def height(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.rgb.shape[1])
+
+
+def _get(path, obj, key, typ=None, n=None):
+    if not isinstance(obj, dict) or key not in obj:
+        raise FormatError(path, key, "missing")
+    v = obj[key]
+    if n is not None:
+        if not isinstance(v, list) or len(v) != n:
+            raise FormatError(path, key, f"expected a list of {n} numbers")
+        arr = np.asarray(v, dtype=np.float64)
+        if not np.all(np.isfinite(arr)):
+            raise FormatError(path, key, "non-finite values")
+        return arr
+    if typ is not None and (not isinstance(v, typ) or isinstance(v, bool)):
+        raise FormatError(path, key, f"expected {typ.__name__ if isinstance(typ, type) else typ}")
+    return v
+
+
+class BopDataset:
+    """Reader of a flope BOP dataset (see module docstring). ``ds[i]`` -> :class:`View`."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.scene_dir = scene_dir(self.root)
+        meta_path = self.root / "flope_dataset.json"
+        self.meta = read_json(meta_path) if meta_path.exists() else {}
+        if self.meta and self.meta.get("format") != DATASET_FORMAT:
+            raise FormatError(meta_path, "format", f"expected {DATASET_FORMAT!r}, got {self.meta.get('format')!r}")
+        if self.meta and not self.meta.get("complete", False):
+            raise FormatError(meta_path, "complete", "dataset render did not finish; re-run `flope render` to resume")
+        cam_path = self.scene_dir / "scene_camera.json"
+        gt_path = self.scene_dir / "scene_gt.json"
+        info_path = self.scene_dir / "scene_gt_info.json"
+        self._cams = read_json(cam_path)
+        self._gts = read_json(gt_path)
+        self._infos = read_json(info_path)
+        for p, d in [(cam_path, self._cams), (gt_path, self._gts), (info_path, self._infos)]:
+            if not isinstance(d, dict):
+                raise FormatError(p, "<root>", "expected an object keyed by image id")
+        self.im_ids = sorted(int(k) for k in self._cams)
+        for im in self.im_ids:
+            if str(im) not in self._gts:
+                raise FormatError(gt_path, str(im), "image id present in scene_camera.json is missing")
+            if str(im) not in self._infos or len(self._infos[str(im)]) != len(self._gts[str(im)]):
+                raise FormatError(info_path, str(im), "missing, or a different number of entries than scene_gt.json")
+        self._cam_path, self._gt_path, self._info_path = cam_path, gt_path, info_path
+
+    def __len__(self) -> int:
+        return len(self.im_ids)
+
+    def camera(self, im_id: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """(K, world_from_camera, depth_scale_mm) of view ``im_id``."""
+        c = self._cams[str(im_id)]
+        where = f"{im_id}"
+        K = _get(self._cam_path, c, "cam_K", n=9).reshape(3, 3)
+        R = _get(self._cam_path, c, "cam_R_w2c", n=9).reshape(3, 3)
+        t = _get(self._cam_path, c, "cam_t_w2c", n=3) / 1000.0
+        scale = _get(self._cam_path, c, "depth_scale", (int, float))
+        cfw = np.eye(4)
+        cfw[:3, :3], cfw[:3, 3] = R, t
+        del where
+        return K, invert_rigid(cfw), float(scale)
+
+    def ground_truth(self, im_id: int, id_map: np.ndarray | None = None) -> list[GtFlower]:
+        K, _, _ = self.camera(im_id)
+        out = []
+        for gi, (g, inf) in enumerate(zip(self._gts[str(im_id)], self._infos[str(im_id)])):
+            R = _get(self._gt_path, g, "cam_R_m2c", n=9).reshape(3, 3)
+            t = _get(self._gt_path, g, "cam_t_m2c", n=3) / 1000.0
+            c = np.array([K[0, 0] * t[0] / t[2] + K[0, 2], K[1, 1] * t[1] / t[2] + K[1, 2]])
+            out.append(GtFlower(
+                flower_id=int(_get(self._gt_path, g, "flower_id", int)), R_camera_flower=R, t_camera_flower_m=t,
+                bbox_obj=tuple(int(x) for x in _get(self._info_path, inf, "bbox_obj", n=4)),
+                bbox_visib=tuple(int(x) for x in _get(self._info_path, inf, "bbox_visib", n=4)),
+                px_count_all=int(inf.get("px_count_all", 0)),
+                px_count_visib=int(_get(self._info_path, inf, "px_count_visib", int)),
+                visib_fract=float(_get(self._info_path, inf, "visib_fract", (int, float))),
+                center_px=c, _mask_path=self.scene_dir / "mask_visib" / f"{im_id:06d}_{gi:06d}.png", _id_map=id_map))
+        return out
+
+    def rgb_path(self, im_id: int) -> Path:
+        return self.scene_dir / "rgb" / f"{im_id:06d}.jpg"
+
+    def __getitem__(self, i: int) -> View:
+        im = self.im_ids[i]
+        K, T, scale = self.camera(im)
+        rgb = read_rgb(self.rgb_path(im))
+        depth = depth_from_uint16(read_png_u16(self.scene_dir / "depth" / f"{im:06d}.png"), scale)
+        ids = read_png_u16(self.scene_dir / "flower_id" / f"{im:06d}.png").astype(np.int32) - 1
+        return View(im, rgb, depth, K, T, ids, self.ground_truth(im, ids))
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
