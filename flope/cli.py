@@ -132,7 +132,7 @@ def render(scene: Path = typer.Argument(..., help="Scene folder."),
             summary["contact_sheet"] = str(make_contact_sheet(BopDataset(out), out / "contact_sheet.png", radii=radii))
     except FlopeError as e:
         _fail(e)
-    console.print_json(json.dumps(summary))
+    typer.echo(json.dumps(summary, indent=2))
 
 
 @app.command("demo")
