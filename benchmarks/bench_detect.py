@@ -1,0 +1,111 @@
+"""Detector speed on 1280x720 frames: PyTorch vs ONNX Runtime at several input sizes, with the
+accuracy each size gives on a held-out dataset (optional).
+
+    python benchmarks/bench_detect.py [--weights W] [--dataset HELD_OUT] [--sizes 320,416,480,640]
+                                      [--backends torch,onnx] [--frames 30] [--threads 2] [--json out.json]
+
+Frames: the dataset's views when given (1280x720 renders), else synthetic 1280x720 frames of
+white flowers (flope.detect.synthetic). Timing is end to end per frame (letterbox, network,
+NMS, full-resolution masks, centres), after 3 warm-up frames; FPS = 1000 / mean ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def frames_from(dataset, n):
+    from flope.dataset import BopDataset
+
+    ds = BopDataset(dataset)
+    idx = np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int)
+    return [ds[int(i)].rgb for i in idx]
+
+
+def synthetic_frames(n):
+    from flope.detect.synthetic import synthetic_view
+
+    rng = np.random.default_rng(0)
+    return [synthetic_view(rng, 720, 1280, 12, radius_px=(20, 90))[0] for _ in range(n)]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default=None, help="flope detector checkpoint (default: the committed student)")
+    ap.add_argument("--dataset", default=None, help="held-out BOP dataset: frames + accuracy per size")
+    ap.add_argument("--sizes", default="320,416,480,640")
+    ap.add_argument("--backends", default="torch,onnx")
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--eval-views", type=int, default=None, help="views used for accuracy (default: all)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--conf", type=float, default=0.25)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+
+    import torch
+
+    from flope.detect.detector import FlowerDetector, default_weights
+    from flope.detect.evaluate import detector_fn, evaluate_detectors
+    from flope.detect.teacher import ExactTeacher
+
+    torch.set_num_threads(a.threads)
+    weights = Path(a.weights) if a.weights else default_weights()
+    frames = frames_from(a.dataset, a.frames) if a.dataset else synthetic_frames(a.frames)
+    assert all(f.shape == (720, 1280, 3) for f in frames), "benchmark frames must be 1280x720"
+    rows = []
+    for size in [int(s) for s in a.sizes.split(",")]:
+        for be in a.backends.split(","):
+            det = FlowerDetector(weights, backend=be, imgsz=size, conf=a.conf, threads=a.threads)
+            for f in frames[:3]:
+                det.detect(f)
+            ms, parts, n_det = [], {"pre_ms": [], "net_ms": [], "post_ms": []}, []
+            for f in frames:
+                t0 = time.perf_counter()
+                d = det.detect(f)
+                ms.append((time.perf_counter() - t0) * 1e3)
+                n_det.append(len(d))
+                for k in parts:
+                    parts[k].append(det.last_timing[k])
+            row = {"backend": be, "imgsz": size, "input": "x".join(map(str, _input_hw(size))), "ms_mean": float(np.mean(ms)),
+                   "ms_p90": float(np.percentile(ms, 90)), "fps": 1000.0 / float(np.mean(ms)),
+                   **{k: float(np.mean(v)) for k, v in parts.items()}, "detections_per_frame": float(np.mean(n_det))}
+            if a.dataset and be == a.backends.split(",")[0]:
+                rep = evaluate_detectors(a.dataset, {"teacher": ExactTeacher().label, "student": detector_fn(det)},
+                                         reference="teacher", max_views=a.eval_views)["models"]["student"]
+                row.update({k: rep[k] for k in ("detection_error_px", "detection_error_px_matched_median", "success_rate",
+                                                "precision", "recall", "mask_mAP50", "dice_vs_reference")})
+            rows.append(row)
+            print(_fmt(row), flush=True)
+    out = {"machine": {"platform": platform.platform(), "python": sys.version.split()[0], "torch": torch.__version__,
+                       "threads": a.threads, "cpu_count": __import__("os").cpu_count()},
+           "weights": str(weights), "frames": len(frames), "frame_source": a.dataset or "synthetic 1280x720", "rows": rows}
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def _input_hw(size):
+    from flope.detect.detector import letterbox_shape
+
+    return letterbox_shape(720, 1280, size)[2][::-1]
+
+
+def _fmt(r):
+    s = (f"{r['backend']:6s} imgsz {r['imgsz']:4d} ({r['input']}): {r['ms_mean']:7.1f} ms  {r['fps']:6.1f} FPS "
+         f"(pre {r['pre_ms']:.1f}, net {r['net_ms']:.1f}, post {r['post_ms']:.1f} ms; {r['detections_per_frame']:.1f} det/frame)")
+    if "success_rate" in r:
+        s += (f"  | error {r['detection_error_px']:.2f} px, success {r['success_rate']:.1%}, P {r['precision']:.1%}, "
+              f"R {r['recall']:.1%}, mAP50 {r['mask_mAP50']:.3f}, DICE {r['dice_vs_reference']:.3f}")
+    return s
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,37 @@
+"""Stage 3: flower detection and instance segmentation (FloPE's teacher -> student distillation).
+
+- Teachers (:mod:`.teacher`): :class:`ExactTeacher` (renderer flower-id maps; the default on
+  the embedded plant) and :class:`GroundedSamTeacher` (Grounding DINO "white flower" boxes +
+  SAM masks, Hugging Face transformers); :func:`label_dataset`, :class:`TeacherLabels`,
+  :func:`teacher_quality`.
+- Student: :func:`export_yolo_seg` (BOP + labels -> Ultralytics YOLO-seg dataset),
+  :func:`train_detector` (YOLO11n-seg, offline), :class:`FlowerDetector` (PyTorch / ONNX
+  Runtime / OpenVINO backends, results at the image's own resolution), :func:`export_onnx`.
+- Measurement (:mod:`.evaluate`): :func:`evaluate_detectors` (detection error, success rate,
+  precision, recall, mask mAP, DICE), :func:`compare_center_methods`.
+
+Heavy dependencies (torch, ultralytics, transformers, onnxruntime) are imported lazily.
+"""
+
+from .centers import CENTER_METHODS, DEFAULT_CENTER_METHOD, mask_center, mask_centers
+from .types import Detections
+
+_LAZY = {
+    "ExactTeacher": "teacher", "GroundedSamTeacher": "teacher", "TeacherLabels": "teacher", "label_dataset": "teacher",
+    "teacher_quality": "teacher", "make_teacher": "teacher", "format_quality": "teacher",
+    "export_yolo_seg": "yolo_export", "train_detector": "train",
+    "FlowerDetector": "detector", "export_onnx": "detector", "default_weights": "detector",
+    "convert_ultralytics_checkpoint": "detector", "load_checkpoint": "detector",
+    "evaluate_detectors": "evaluate", "compare_center_methods": "evaluate", "VisibilityRule": "evaluate",
+    "format_report": "evaluate", "write_synthetic_dataset": "synthetic",
+}
+
+__all__ = ["Detections", "CENTER_METHODS", "DEFAULT_CENTER_METHOD", "mask_center", "mask_centers", *_LAZY]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,139 @@
+"""CLI of the detection stage: a Typer sub-app (``train``, ``eval``, ``teacher-label``), each a
+thin layer over one library call. Mounted by ``flope/cli.py`` as ``flope train detector``,
+``flope eval detector`` and ``flope detect teacher-label``."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+
+from ..errors import FlopeError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Flower detection: teacher labels, student training, evaluation.")
+console = Console(stderr=True)
+
+
+def _fail(e: Exception) -> None:
+    console.print(f"[red]error:[/red] {e}")
+    raise typer.Exit(2)
+
+
+def _teacher(name: str, dino: Optional[str], sam: Optional[str], prompt: str, box_threshold: float,
+             text_threshold: float, device: Optional[str]):
+    from .train import resolve_teacher
+    from .teacher import GroundedSamTeacher
+
+    if name in ("grounded-sam", "grounded_sam"):
+        kw = dict(prompt=prompt, box_threshold=box_threshold, text_threshold=text_threshold, device=device)
+        if dino:
+            kw["dino"] = dino
+        if sam:
+            kw["sam"] = sam
+        return GroundedSamTeacher(**kw)
+    return resolve_teacher(name)
+
+
+@app.command("train")
+def train_detector(dataset: Path = typer.Argument(..., help="Training BOP dataset (flope render output)."),
+                   out: Path = typer.Option(Path("runs/detector"), help="Output folder (detector.pt, train.json, Ultralytics run)."),
+                   teacher: str = typer.Option("exact", help="'exact' (renderer flower-id maps), 'grounded-sam', or a labels folder from teacher-label."),
+                   val: Optional[Path] = typer.Option(None, help="Validation BOP dataset (default: a split of DATASET)."),
+                   epochs: int = typer.Option(60), imgsz: int = typer.Option(640), batch: int = typer.Option(16),
+                   model: str = typer.Option("yolo11n-seg.yaml", help="Ultralytics model yaml."),
+                   pretrained: Optional[Path] = typer.Option(None, help="Local pretrained Ultralytics .pt to start from."),
+                   device: Optional[str] = typer.Option(None, help="cpu / cuda / cuda:1; default: CUDA when available."),
+                   workers: int = typer.Option(2), seed: int = typer.Option(0),
+                   val_fraction: float = typer.Option(0.1, help="Share of DATASET's views kept for validation when --val is not given."),
+                   commit: bool = typer.Option(False, "--commit", help="Also copy detector.pt to the committed student path."),
+                   overwrite: bool = typer.Option(False, help="Replace an existing OUT/detector.pt.")) -> None:
+    """Distil a teacher's labels into a YOLO11n-seg student (Ultralytics, offline)."""
+    import shutil
+
+    from .detector import DEFAULT_WEIGHTS
+    from .train import train_detector as train
+
+    cmd = "flope " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        p = train(dataset, out, teacher=teacher, val_dataset=val, epochs=epochs, imgsz=imgsz, batch=batch, model=model,
+                  pretrained=pretrained, device=device, workers=workers, seed=seed, val_fraction=val_fraction,
+                  overwrite=overwrite, command=cmd)
+    except FlopeError as e:
+        _fail(e)
+    console.print(f"wrote {p}")
+    if commit:
+        DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(p, DEFAULT_WEIGHTS)
+        console.print(f"copied to {DEFAULT_WEIGHTS}")
+
+
+@app.command("eval")
+def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset."),
+                  weights: Optional[Path] = typer.Option(None, help="Student checkpoint (default: the committed student)."),
+                  backend: str = typer.Option("onnx", help="torch | onnx | openvino"),
+                  imgsz: Optional[int] = typer.Option(None, help="Student input long side (default: training imgsz)."),
+                  conf: float = typer.Option(0.25), teacher: List[str] = typer.Option(["exact"], help="Teacher(s) to evaluate beside the student: exact, grounded-sam or a labels folder. The first is the DICE reference."),
+                  dino: Optional[str] = typer.Option(None), sam: Optional[str] = typer.Option(None),
+                  min_visib: float = typer.Option(0.3, help="True flowers: visib_fract at least this..."),
+                  min_px: int = typer.Option(30, help="...and at least this many visible pixels (centre inside the image)."),
+                  success_px: float = typer.Option(20.0), max_views: Optional[int] = typer.Option(None),
+                  centers: bool = typer.Option(False, "--centers", help="Also compare the 2D-centre methods on the exact masks."),
+                  device: Optional[str] = typer.Option(None), threads: Optional[int] = typer.Option(None),
+                  json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here.")) -> None:
+    """Teacher(s) and student side by side on a held-out dataset: table + JSON."""
+    from ..io_utils import write_text_atomic
+    from .detector import FlowerDetector
+    from .evaluate import VisibilityRule, compare_center_methods, detector_fn, dumps, evaluate_detectors, format_report
+
+    try:
+        det = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads)
+        models = {}
+        for t in teacher:
+            tt = _teacher(t, dino, sam, "white flower", 0.3, 0.3, device)
+            models[f"teacher:{getattr(tt, 'name', t)}"] = tt.label
+        models[f"student:{det.backend_name}@{det.imgsz}"] = detector_fn(det)
+        rule = VisibilityRule(min_visib_fract=min_visib, min_px=min_px)
+        report = evaluate_detectors(dataset, models, reference=next(iter(models)), rule=rule, success_px=success_px,
+                                    max_views=max_views)
+        if centers:
+            report["center_methods"] = compare_center_methods(dataset, rule, max_views)
+    except FlopeError as e:
+        _fail(e)
+    print(format_report(report))
+    if centers:
+        for m, r in report["center_methods"]["methods"].items():
+            print(f"centre by {m:9s}: mean {r['mean_px']:.2f} px, median {r['median_px']:.2f}, p95 {r['p95_px']:.2f}, <=20 px {r['within_20px']:.2%}")
+    if json_out:
+        write_text_atomic(json_out, dumps(report) + "\n")
+        console.print(f"wrote {json_out}")
+
+
+@app.command("teacher-label")
+def teacher_label(dataset: Path = typer.Argument(..., help="BOP dataset to label."),
+                  out: Path = typer.Option(..., help="Labels folder to write."),
+                  teacher: str = typer.Option("exact", help="exact | grounded-sam"),
+                  dino: Optional[str] = typer.Option(None, help="Grounding DINO id or local folder (default IDEA-Research/grounding-dino-tiny)."),
+                  sam: Optional[str] = typer.Option(None, help="SAM id or local folder (default facebook/sam-vit-huge)."),
+                  prompt: str = typer.Option("white flower"), box_threshold: float = typer.Option(0.3),
+                  text_threshold: float = typer.Option(0.3), device: Optional[str] = typer.Option(None),
+                  quality: bool = typer.Option(True, help="Print the quality report against the exact labels."),
+                  overwrite: bool = typer.Option(False)) -> None:
+    """Label every view with a teacher (boxes, scores, centres, instance masks)."""
+    from .teacher import format_quality, label_dataset, teacher_quality
+
+    try:
+        t = _teacher(teacher, dino, sam, prompt, box_threshold, text_threshold, device)
+        labels = label_dataset(dataset, t, out, overwrite=overwrite)
+        console.print(f"wrote {out} ({len(labels.im_ids)} views)")
+        if quality:
+            print(format_quality(teacher_quality(dataset, labels)))
+    except FlopeError as e:
+        _fail(e)
+
+
+if __name__ == "__main__":  # python -m flope.detect.cli ... (before the lead mounts it under `flope`)
+    app()

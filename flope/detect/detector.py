@@ -1,0 +1,412 @@
+"""The student at inference: a YOLO-seg flower detector on PyTorch, ONNX Runtime or OpenVINO.
+
+``FlowerDetector(weights, backend=...).detect(rgb)`` returns :class:`Detections` at the
+image's own resolution: boxes, scores, 2D centres, instance masks (letterbox undone), and an
+empty result when there is no flower. Pre- and post-processing are flope's own numpy code,
+shared by every backend, so backends differ only in the network they run:
+
+1. letterbox: resize the long side to ``imgsz`` (aspect kept), pad each side to a multiple of
+   32 with grey 114 (Ultralytics' rectangular inference; 1280x720 at 640 -> 640x384 input);
+2. network: ``(1, 4 + 1 + 32, A)`` xyxy boxes / score / mask coefficients, ``(1, 32, h/4, w/4)`` protos;
+3. confidence threshold, greedy NMS, ``max_det``;
+4. masks: each instance's prototype combination is warped (bilinear, inverse affine of the
+   letterbox) straight onto the pixels of its box in the original image and thresholded
+   at 0.5 probability; pixels outside the box are off (as Ultralytics' ``crop_mask``).
+
+Weights: flope's compact checkpoint (``format: flope.detector/1``: the Ultralytics model
+yaml, an fp16 state dict, training metadata), loaded with ``torch.load(weights_only=True)``.
+:func:`export_onnx` writes the ONNX model (dynamic input size) the ONNX / OpenVINO backends
+run; it is cached beside the weights' hash in ``$FLOPE_CACHE/detector``.
+
+Images in RGB (docs/conventions.md); boxes pixel-edge ``x1 y1 x2 y2``; centres pixel-centre ``(u, v)``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import FlopeError, FormatError
+from ._util import flope_cache_dir, pick_device
+from .centers import DEFAULT_CENTER_METHOD, mask_center
+from .types import Detections
+
+CHECKPOINT_FORMAT = "flope.detector/1"
+DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "flower-yolo11n-seg.pt"
+STRIDE = 32
+BACKENDS = ("torch", "onnx", "openvino")
+MAX_NMS = 3000
+
+
+def fast_nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Greedy NMS (OpenCV's C++ ``NMSBoxes``), indices best score first; same rule as
+    :func:`flope.detect.teacher.nms` (a box is dropped when its IoU with a kept one exceeds ``iou``)."""
+    if len(boxes) == 0:
+        return np.zeros(0, np.int64)
+    b = np.asarray(boxes, np.float64)
+    xywh = np.stack([b[:, 0], b[:, 1], b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], 1)
+    idx = cv2.dnn.NMSBoxes(xywh.tolist(), np.asarray(scores, np.float64).tolist(), 0.0, float(iou))
+    idx = np.asarray(idx, np.int64).reshape(-1)
+    return idx[np.argsort(-np.asarray(scores)[idx], kind="stable")]
+
+
+# ----------------------------------------------------------------------------- checkpoint
+def default_weights() -> Path:
+    """The committed student (trained on the default plant)."""
+    if not DEFAULT_WEIGHTS.exists():
+        raise FlopeError(f"{DEFAULT_WEIGHTS}: no committed student detector yet; train one with "
+                         "`flope train detector DATASET --out runs/detector` and pass --weights runs/detector/detector.pt")
+    return DEFAULT_WEIGHTS
+
+
+def save_checkpoint(model, path: str | Path, meta: dict | None = None, half: bool = True) -> Path:
+    """Save an (unfused) Ultralytics ``SegmentationModel`` as a flope detector checkpoint."""
+    import torch
+
+    from ..io_utils import atomic_path
+
+    if not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()):
+        raise ValueError("the model is fused (Conv+BN merged); save the unfused model")
+    sd = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu()) for k, v in model.state_dict().items()}
+    ckpt = {"format": CHECKPOINT_FORMAT, "yaml": _plain(dict(model.yaml)), "state_dict": sd,
+            "names": {int(k): str(v) for k, v in dict(getattr(model, "names", {0: "flower"})).items()},
+            "meta": _plain(meta or {})}
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save(ckpt, tmp)
+    return Path(path)
+
+
+def _plain(obj):
+    """JSON-like copy (dicts, lists, str, int, float, bool, None) loadable with weights_only=True."""
+    if isinstance(obj, dict):
+        return {str(k) if not isinstance(k, int) else k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return str(obj)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a flope detector checkpoint (``torch.load(weights_only=True)``), checking its fields."""
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise FormatError(path, "<file>", "does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, OSError, EOFError) as e:
+        raise FormatError(path, "<file>", f"not a flope detector checkpoint ({type(e).__name__}: {str(e)[:200]}); "
+                          "an Ultralytics best.pt converts with flope.detect.convert_ultralytics_checkpoint") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise FormatError(path, "format", f"expected {CHECKPOINT_FORMAT!r}")
+    for key in ("yaml", "state_dict"):
+        if key not in ckpt:
+            raise FormatError(path, key, "missing")
+    return ckpt
+
+
+def build_model(ckpt: dict, path: str | Path = "<memory>"):
+    """The Ultralytics ``SegmentationModel`` of a checkpoint dict, in eval mode, float32, unfused."""
+    from .ultralytics_env import ultralytics_offline
+
+    ultralytics_offline()
+    from ultralytics.nn.tasks import SegmentationModel
+
+    yaml = dict(ckpt["yaml"])
+    model = SegmentationModel(yaml, ch=int(yaml.get("channels", 3)), nc=int(yaml.get("nc", 1)), verbose=False)
+    missing, unexpected = model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}, strict=False)
+    if missing or unexpected:
+        raise FormatError(path, "state_dict", f"does not fit the model yaml (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.names = {int(k): v for k, v in ckpt.get("names", {0: "flower"}).items()}
+    return model.float().eval()
+
+
+def convert_ultralytics_checkpoint(src: str | Path, dst: str | Path, meta: dict | None = None) -> Path:
+    """Convert an Ultralytics ``best.pt``/``last.pt`` (a pickled model: trusted files only; it is
+    loaded by Ultralytics' own loader) to a flope detector checkpoint."""
+    from .ultralytics_env import ultralytics_offline
+
+    ultralytics_offline()
+    from ultralytics.nn.tasks import load_checkpoint as ul_load
+
+    model, _ = ul_load(str(src))
+    return save_checkpoint(model, dst, meta=dict(meta or {}, converted_from=str(src)))
+
+
+class _ExportNet:
+    """``x -> (pred (B, 4+nc+nm, A) xyxy, proto (B, nm, h/4, w/4))`` around a SegmentationModel."""
+
+    @staticmethod
+    def make(model, dynamic: bool):
+        import torch
+
+        head = model.model[-1]
+        head.export = True
+        head.xyxy = True
+        head.dynamic = dynamic
+        head.format = "onnx" if dynamic else None
+
+        class Net(torch.nn.Module):
+            def __init__(self, m):
+                super().__init__()
+                self.m = m
+
+            def forward(self, x):
+                y, proto = self.m(x)
+                return y, proto
+
+        return Net(model).eval()
+
+
+def _file_hash(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def export_onnx(weights: str | Path | None = None, out: str | Path | None = None, opset: int = 17) -> Path:
+    """Export a flope detector checkpoint to ONNX (inputs ``images`` (1, 3, H, W) float in [0, 1],
+    H and W dynamic multiples of 32; outputs ``pred``, ``proto``). Default ``out``: a cache
+    file named by the weights' hash (reused when present)."""
+    import torch
+
+    weights = Path(weights) if weights else default_weights()
+    ckpt = load_checkpoint(weights)  # clear error for a missing / wrong file
+    if out is None:
+        out = flope_cache_dir() / "detector" / f"{weights.stem}-{_file_hash(weights)}-op{opset}.onnx"
+        if out.exists():
+            return out
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model = build_model(ckpt, weights).fuse(verbose=False)
+    net = _ExportNet.make(model, dynamic=True)
+    dummy = torch.zeros(1, 3, 384, 640)
+    from ..io_utils import atomic_path
+
+    import warnings
+
+    with atomic_path(out, suffix=".onnx") as tmp, torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter: no onnxscript needed
+        torch.onnx.export(net, (dummy,), str(tmp), opset_version=opset, input_names=["images"], output_names=["pred", "proto"],
+                          dynamic_axes={"images": {2: "height", 3: "width"}, "pred": {2: "anchors"}, "proto": {2: "ph", 3: "pw"}},
+                          dynamo=False, do_constant_folding=True)
+    return out
+
+
+# ----------------------------------------------------------------------------- backends
+class _TorchBackend:
+    name = "torch"
+
+    def __init__(self, weights: Path, device: str | None, threads: int | None):
+        import torch
+
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.torch = torch
+        self.device = pick_device(device)
+        ckpt = load_checkpoint(weights)
+        self.meta = ckpt.get("meta", {})
+        self.net = _ExportNet.make(build_model(ckpt, weights).fuse(verbose=False), dynamic=False).to(self.device)
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with self.torch.inference_mode():
+            y, p = self.net(self.torch.from_numpy(x).to(self.device))
+        return y.float().cpu().numpy(), p.float().cpu().numpy()
+
+
+class _OnnxBackend:
+    name = "onnx"
+
+    def __init__(self, weights: Path, device: str | None, threads: int | None, onnx_path: Path | None = None):
+        import onnxruntime as ort
+
+        self.path = Path(onnx_path) if onnx_path else export_onnx(weights)
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = int(threads)
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        avail = ort.get_available_providers()
+        want_gpu = (device is None or str(device).startswith("cuda")) and "CUDAExecutionProvider" in avail
+        providers = (["CUDAExecutionProvider"] if want_gpu else []) + ["CPUExecutionProvider"]
+        self.session = ort.InferenceSession(str(self.path), so, providers=providers)
+        self.meta = load_checkpoint(weights).get("meta", {}) if weights else {}
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y, p = self.session.run(["pred", "proto"], {"images": x})
+        return y, p
+
+
+class _OpenVinoBackend:
+    name = "openvino"
+
+    def __init__(self, weights: Path, device: str | None, threads: int | None):
+        try:
+            import openvino as ov
+        except ImportError as e:
+            raise FlopeError("backend 'openvino' needs the openvino package (pip install openvino); use 'onnx' or 'torch'") from e
+        core = ov.Core()
+        cfg = {"INFERENCE_NUM_THREADS": int(threads)} if threads else {}
+        self.model = core.compile_model(str(export_onnx(weights)), "AUTO" if device is None else str(device).upper(), cfg)
+        self.meta = load_checkpoint(weights).get("meta", {})
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        res = self.model([x])
+        return np.asarray(res[self.model.output(0)]), np.asarray(res[self.model.output(1)])
+
+
+# ----------------------------------------------------------------------------- pre / post
+def letterbox_shape(height: int, width: int, imgsz: int) -> tuple[float, tuple[int, int], tuple[int, int]]:
+    """(scale, (new_h, new_w) resized, (in_h, in_w) padded to multiples of 32) for rect inference."""
+    r = imgsz / max(height, width)
+    nh, nw = max(1, int(round(height * r))), max(1, int(round(width * r)))
+    ih, iw = int(np.ceil(nh / STRIDE) * STRIDE), int(np.ceil(nw / STRIDE) * STRIDE)
+    return r, (nh, nw), (ih, iw)
+
+
+def letterbox(rgb: np.ndarray, imgsz: int) -> tuple[np.ndarray, float, tuple[float, float]]:
+    """Network input (1, 3, H', W') float32 in [0, 1] and the transform: input = original*r + (pad_x, pad_y)."""
+    h, w = rgb.shape[:2]
+    r, (nh, nw), (ih, iw) = letterbox_shape(h, w, imgsz)
+    img = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR) if (nh, nw) != (h, w) else rgb
+    top, left = (ih - nh) // 2, (iw - nw) // 2
+    img = cv2.copyMakeBorder(img, top, ih - nh - top, left, iw - nw - left, cv2.BORDER_CONSTANT, value=(114, 114, 114))
+    x = np.ascontiguousarray(img.transpose(2, 0, 1)[None], dtype=np.float32) / 255.0
+    # cv2.resize maps pixel-edge coordinates linearly: x_in = x_orig * (nw / w); use the per-axis scale
+    return x, r, (float(left), float(top))
+
+
+class FlowerDetector:
+    """YOLO-seg flower detector. ``detect(rgb)`` -> :class:`Detections` at ``rgb``'s resolution.
+
+    ``weights``: flope detector checkpoint (default: the committed student). ``backend``:
+    ``"torch"``, ``"onnx"`` (ONNX Runtime; exported on first use) or ``"openvino"``.
+    ``imgsz``: long side of the network input (default: the training imgsz in the checkpoint).
+    ``conf``, ``iou``, ``max_det``: score threshold, NMS IoU, cap on detections.
+    ``center_method``: how the 2D centre is taken from each mask (:mod:`flope.detect.centers`).
+    ``device``: None picks CUDA when available. ``threads``: CPU threads (None: library default).
+    """
+
+    def __init__(self, weights: str | Path | None = None, backend: str = "onnx", imgsz: int | None = None,
+                 conf: float = 0.25, iou: float = 0.6, max_det: int = 100, center_method: str = DEFAULT_CENTER_METHOD,
+                 device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.weights = Path(weights) if weights else default_weights()
+        if backend == "torch":
+            self.backend = _TorchBackend(self.weights, device, threads)
+        elif backend == "onnx":
+            self.backend = _OnnxBackend(self.weights, device, threads, Path(onnx_path) if onnx_path else None)
+        else:
+            self.backend = _OpenVinoBackend(self.weights, device, threads)
+        meta = getattr(self.backend, "meta", {}) or {}
+        self.imgsz = int(imgsz or meta.get("imgsz", 640))
+        self.conf, self.iou, self.max_det = float(conf), float(iou), int(max_det)
+        self.center_method = center_method
+        self.last_timing: dict[str, float] = {}
+
+    @classmethod
+    def from_backend(cls, backend, imgsz: int = 640, conf: float = 0.25, iou: float = 0.6, max_det: int = 100,
+                     center_method: str = DEFAULT_CENTER_METHOD) -> "FlowerDetector":
+        """A detector around any callable ``x (1, 3, H, W) -> (pred, proto)`` (same layout as the
+        exported network): for custom runtimes and for testing the pre/post-processing."""
+        self = cls.__new__(cls)
+        self.weights, self.backend = None, backend
+        self.imgsz, self.conf, self.iou, self.max_det = int(imgsz), float(conf), float(iou), int(max_det)
+        self.center_method, self.last_timing = center_method, {}
+        return self
+
+    @property
+    def backend_name(self) -> str:
+        return getattr(self.backend, "name", type(self.backend).__name__)
+
+    def __call__(self, rgb: np.ndarray) -> Detections:
+        return self.detect(rgb)
+
+    def detect(self, rgb: np.ndarray) -> Detections:
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+        t0 = time.perf_counter()
+        x, r, pad = letterbox(rgb, self.imgsz)
+        t1 = time.perf_counter()
+        pred, proto = self.backend(x)
+        t2 = time.perf_counter()
+        det = self.postprocess(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad)
+        t3 = time.perf_counter()
+        self.last_timing = {"pre_ms": (t1 - t0) * 1e3, "net_ms": (t2 - t1) * 1e3, "post_ms": (t3 - t2) * 1e3}
+        return det
+
+    def postprocess(self, pred: np.ndarray, proto: np.ndarray, image_hw: tuple[int, int], input_hw: tuple[int, int],
+                    pad: tuple[float, float]) -> Detections:
+        """Network outputs of one image -> :class:`Detections` in original pixels."""
+        h, w = image_hw
+        nm = proto.shape[0]
+        p = pred.T  # (A, 4 + nc + nm)
+        nc = p.shape[1] - 4 - nm
+        cls_scores = p[:, 4:4 + nc]
+        scores = cls_scores.max(1)
+        keep = np.flatnonzero(scores > self.conf)
+        if len(keep) == 0:
+            return Detections.empty(h, w)
+        p, scores = p[keep], scores[keep]
+        if len(p) > MAX_NMS:  # keep the best candidates only (as Ultralytics' max_nms)
+            top = np.argpartition(-scores, MAX_NMS)[:MAX_NMS]
+            p, scores = p[top], scores[top]
+        k = fast_nms(p[:, :4], scores, self.iou)[: self.max_det]
+        p, scores = p[k], scores[k]
+        # letterbox inverse: x_orig = (x_in - pad) * (w / new_w) -- per-axis, from the resized size
+        _, (nh, nw), _ = letterbox_shape(h, w, self.imgsz)
+        sx, sy = w / nw, h / nh
+        boxes = (p[:, :4] - [pad[0], pad[1], pad[0], pad[1]]) * [sx, sy, sx, sy]
+        boxes = np.clip(boxes, 0, [w, h, w, h]).astype(np.float32)
+        coefs = p[:, 4 + nc:]
+        ph, pw = proto.shape[1:]
+        down_x, down_y = input_hw[1] / pw, input_hw[0] / ph  # 4
+        masks = np.zeros((len(p), h, w), bool)
+        centers = np.full((len(p), 2), np.nan)
+        ok = np.ones(len(p), bool)
+        for i in range(len(p)):
+            x1, y1, x2, y2 = boxes[i]
+            # output pixels whose centres lie in the box
+            u0, u1 = int(np.ceil(x1 - 0.5)), int(np.floor(x2 - 0.5))
+            v0, v1 = int(np.ceil(y1 - 0.5)), int(np.floor(y2 - 0.5))
+            u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w - 1), min(v1, h - 1)
+            if u1 < u0 or v1 < v0:
+                ok[i] = False
+                continue
+            # proto crop covering the box (+1 cell margin)
+            px0 = max(int(np.floor(((u0 + 0.5) / sx + pad[0]) / down_x - 0.5)) - 1, 0)
+            px1 = min(int(np.ceil(((u1 + 0.5) / sx + pad[0]) / down_x - 0.5)) + 2, pw)
+            py0 = max(int(np.floor(((v0 + 0.5) / sy + pad[1]) / down_y - 0.5)) - 1, 0)
+            py1 = min(int(np.ceil(((v1 + 0.5) / sy + pad[1]) / down_y - 0.5)) + 2, ph)
+            crop = proto[:, py0:py1, px0:px1]
+            logit = (coefs[i] @ crop.reshape(nm, -1)).reshape(py1 - py0, px1 - px0).astype(np.float32)
+            # output pixel (u, v) -> proto coords: ((u + 0.5) / s + pad) / down - 0.5 - crop origin
+            ax, ay = 1.0 / (sx * down_x), 1.0 / (sy * down_y)
+            bx = ((u0 + 0.5) / sx + pad[0]) / down_x - 0.5 - px0
+            by = ((v0 + 0.5) / sy + pad[1]) / down_y - 0.5 - py0
+            M = np.array([[ax, 0.0, bx], [0.0, ay, by]], np.float64)
+            warped = cv2.warpAffine(logit, M, (u1 - u0 + 1, v1 - v0 + 1), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_REPLICATE)
+            m = warped > 0.0
+            if not m.any():
+                ok[i] = False
+                continue
+            masks[i, v0:v1 + 1, u0:u1 + 1] = m
+            c = mask_center(m, self.center_method)
+            centers[i] = (c[0] + u0, c[1] + v0)
+        if not ok.all():
+            masks, boxes, scores, centers = masks[ok], boxes[ok], scores[ok], centers[ok]
+        if len(boxes) == 0:
+            return Detections.empty(h, w)
+        return Detections(boxes, scores, centers, masks, (h, w))

@@ -1,0 +1,126 @@
+"""Matching, metrics (detection error, success, precision/recall, mask AP, DICE), the centre
+methods, and the detection CLI (a thin layer: train / eval / teacher-label)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flope.detect.evaluate import (VisibilityRule, average_precision, compare_center_methods, evaluate_detectors,
+                                   format_report)
+from flope.detect.matching import box_iou, hungarian, mask_dice, mask_iou
+from flope.detect.teacher import ExactTeacher
+from flope.detect.types import Detections
+
+
+@pytest.fixture(scope="module")
+def synthetic_dataset(tmp_path_factory):
+    from flope.detect.synthetic import write_synthetic_dataset
+
+    return write_synthetic_dataset(tmp_path_factory.mktemp("syn") / "ds", n_views=4, seed=11, flowers_per_view=(2, 5),
+                                   empty_views=(1,))
+
+
+def test_overlaps_and_hungarian():
+    a = np.array([[0, 0, 10, 10]], float)
+    b = np.array([[5, 0, 15, 10], [20, 20, 30, 30]], float)
+    np.testing.assert_allclose(box_iou(a, b), [[50 / 150, 0]])
+    m = np.zeros((2, 4, 4), bool)
+    m[0, :2] = True
+    m[1, :, :2] = True
+    np.testing.assert_allclose(mask_iou(m, m), [[1, 4 / 12], [4 / 12, 1]])
+    np.testing.assert_allclose(mask_dice(m, m), [[1, 0.5], [0.5, 1]])
+    cost = np.array([[1.0, 2.0], [1.5, 100.0]])
+    assert hungarian(cost) == [(0, 1), (1, 0)]
+    assert hungarian(cost, max_cost=1.2) == [(0, 0)]
+    assert hungarian(np.zeros((0, 3))) == []
+
+
+def test_average_precision():
+    assert average_precision([0.9, 0.8], [True, True], 2) == pytest.approx(1.0)
+    assert average_precision([0.9, 0.8], [False, True], 1) == pytest.approx(0.5, abs=0.01)
+    assert average_precision([], [], 3) == 0.0
+
+
+def _shifted(det: Detections, dx: int) -> Detections:
+    m = np.roll(det.masks, dx, axis=2)
+    return Detections(det.boxes + [dx, 0, dx, 0], det.scores, det.centers + [dx, 0], m, det.image_size)
+
+
+def test_metrics_on_known_errors(synthetic_dataset):
+    from flope.dataset import BopDataset
+
+    ds = BopDataset(synthetic_dataset)
+    exact = ExactTeacher(center_method="centroid")
+    # ground truth shifted by a known amount: 2 px at the dataset's width = 2 * 1280 / 256 = 10 px at 1280x720
+    rep = evaluate_detectors(ds, {"exact": exact.label, "shifted": lambda v: _shifted(exact.label(v), 2),
+                                  "none": lambda v: Detections.empty(v.height, v.width)},
+                             reference="exact", rule=VisibilityRule(min_visib_fract=0.9, min_px=30))
+    e, s, n = rep["models"]["exact"], rep["models"]["shifted"], rep["models"]["none"]
+    assert e["true_flowers"] > 0 and e["success_rate"] > 0.9 and e["mask_mAP50"] == pytest.approx(1.0)
+    assert e["dice_vs_truth"] == pytest.approx(1.0)
+    # unoccluded synthetic flowers: the exact mask centroid is the projected centre
+    assert e["detection_error_px_matched_median"] < 1.0
+    assert s["detection_error_px_matched_median"] == pytest.approx(10.0 + e["detection_error_px_matched_median"], abs=1.5)
+    assert 0.3 < s["dice_vs_reference"] < 1.0 and s["dice_pairs"] > 0
+    assert n["success_rate"] == 0 and n["detections"] == 0 and n["mask_mAP50"] == 0
+    # a success radius below the shift: nothing succeeds
+    rep2 = evaluate_detectors(ds, {"shifted": lambda v: _shifted(exact.label(v), 2)}, success_px=5.0,
+                              rule=VisibilityRule(min_visib_fract=0.9))
+    assert rep2["models"]["shifted"]["success_rate"] < 0.2
+    table = format_report(rep)
+    assert "success rate" in table and "shifted" in table and "visib_fract >= 0.9" in table
+    json.dumps(rep)
+
+
+def test_false_positives_and_ignored(synthetic_dataset):
+    from flope.dataset import BopDataset
+
+    ds = BopDataset(synthetic_dataset)
+    exact = ExactTeacher()
+
+    def with_fp(v):
+        d = exact.label(v)
+        m = np.zeros((1,) + d.image_size, bool)
+        m[0, :3, :3] = True  # a corner blob: a flower in no ground truth
+        return Detections(np.concatenate([d.boxes, [[0, 0, 3, 3]]]), np.concatenate([d.scores, [0.5]]),
+                          np.concatenate([d.centers, [[1, 1]]]), np.concatenate([d.masks, m]), d.image_size)
+
+    r = evaluate_detectors(ds, {"fp": with_fp})["models"]["fp"]
+    assert r["false_positives"] >= len(ds) and r["precision"] < 1.0
+
+
+def test_compare_center_methods(synthetic_dataset):
+    r = compare_center_methods(synthetic_dataset, VisibilityRule(min_visib_fract=0.95))
+    assert set(r["methods"]) == {"hull", "centroid", "box", "core", "peak"}
+    assert r["methods"]["centroid"]["median_px"] < 1.0  # symmetric unoccluded synthetic flowers
+
+
+def test_cli_teacher_label_and_eval(synthetic_dataset, tmp_path):
+    pytest.importorskip("ultralytics")
+    from typer.testing import CliRunner
+
+    from flope.detect.cli import app
+    from flope.detect.detector import save_checkpoint
+    from flope.detect.ultralytics_env import ultralytics_offline
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["teacher-label", str(synthetic_dataset), "--out", str(tmp_path / "labels")])
+    assert res.exit_code == 0, res.output
+    assert "DICE 1.000" in res.output
+    # an untrained student (random weights) is enough to exercise eval end to end
+    ultralytics_offline()
+    from ultralytics.nn.tasks import SegmentationModel
+
+    net = SegmentationModel("yolo11n-seg.yaml", nc=1, verbose=False)
+    w = save_checkpoint(net, tmp_path / "rand.pt", meta={"imgsz": 96})
+    res = runner.invoke(app, ["eval", str(synthetic_dataset), "--weights", str(w), "--backend", "torch",
+                              "--teacher", str(tmp_path / "labels"), "--json", str(tmp_path / "r.json"), "--centers"])
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert set(rep["models"]) == {"teacher:exact", "student:torch@96"} and "center_methods" in rep
+    assert "detection error" in res.output
+    res = runner.invoke(app, ["eval", str(synthetic_dataset), "--weights", str(tmp_path / "missing.pt")])
+    assert res.exit_code == 2 and "missing.pt" in res.output
