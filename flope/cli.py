@@ -18,6 +18,23 @@ from .errors import FlopeError
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="FloPE: flower pose estimation for robotic pollination.")
 scene_app = typer.Typer(no_args_is_help=True, help="Plant scenes: make the procedural plant, inspect, import.")
 app.add_typer(scene_app, name="scene")
+train_app = typer.Typer(no_args_is_help=True, help="Train the student networks on a rendered dataset.")
+eval_app = typer.Typer(no_args_is_help=True, help="Evaluate on a held-out plant.")
+detect_app = typer.Typer(no_args_is_help=True, help="Teacher labelling and detection tools.")
+app.add_typer(train_app, name="train")
+app.add_typer(eval_app, name="eval")
+app.add_typer(detect_app, name="detect")
+
+
+def _mount() -> None:
+    from .detect import cli as detect_cli
+
+    train_app.command("detector")(detect_cli.train_detector)
+    eval_app.command("detector")(detect_cli.eval_detector)
+    detect_app.command("teacher-label")(detect_cli.teacher_label)
+
+
+_mount()
 console = Console(stderr=True)
 
 
