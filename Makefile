@@ -7,7 +7,8 @@ setup:
 demo: setup
 	.venv/bin/flope demo out/demo
 
-test: setup
+test:
+	bash scripts/setup.sh --test
 	bash scripts/test.sh
 
 bench: setup

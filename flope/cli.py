@@ -32,6 +32,9 @@ def _mount() -> None:
     train_app.command("detector")(detect_cli.train_detector)
     eval_app.command("detector")(detect_cli.eval_detector)
     detect_app.command("teacher-label")(detect_cli.teacher_label)
+    from .annotate import cli as annotate_cli
+
+    app.command("annotate")(annotate_cli.annotate)
 
 
 _mount()
