@@ -1,0 +1,40 @@
+"""The renderer's output type and the image-model constants shared by all backends."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: a Gaussian is skipped at a pixel when its alpha is below this (INRIA / gsplat)
+ALPHA_MIN = 1.0 / 255.0
+#: alpha is clamped to this (INRIA)
+ALPHA_MAX = 0.99
+#: a pixel stops when the transmittance would drop below this (INRIA: the Gaussian that would
+#: push T below it is not blended)
+T_MIN = 1e-4
+#: low-pass dilation added to the diagonal of every 2D covariance, px^2 (INRIA / gsplat eps2d)
+EPS_2D = 0.3
+#: Jacobian clamp: |x/z| <= 1.3 * tan(half fov), as INRIA
+FOV_CLAMP = 1.3
+
+
+@dataclass
+class RenderOutput:
+    """One rendered view (OpenCV pixel grid, row v = 0 at the top).
+
+    - ``rgb`` (H, W, 3) float32 in [0, 1], composited over the background
+    - ``depth`` (H, W) float32 metres, **median z-depth**: camera-frame z of the Gaussian at
+      which the accumulated opacity first reaches >= 0.5; 0 where it never does
+    - ``alpha`` (H, W) float32, accumulated opacity 1 - T
+    - ``flower_id`` (H, W) int32, flower id of that same Gaussian; -1 where none / no ids
+    - ``n_blends``: number of Gaussian-pixel alpha evaluations (see the backend's docs)
+    - ``timings``: seconds per stage
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    alpha: np.ndarray
+    flower_id: np.ndarray
+    n_blends: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
