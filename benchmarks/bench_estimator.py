@@ -1,0 +1,92 @@
+"""End-to-end speed of the estimator P(I, D) at 1280×720 on this machine, per stage.
+
+    python benchmarks/bench_estimator.py --dataset /work/data/heldout1 --views 30 [--detector W.pt] [--threads 1]
+
+Stages: detect (the student YOLO11n-seg on ONNX Runtime when its weights exist, else the exact
+teacher from the flower-id map, labelled as such), crop (rectified, masked crops), orient
+(PoseNet, all crops of the frame in one batch), uplift (mask depth, 3D point, covariance,
+world frame). Frames are loaded first, so JPEG/PNG decoding is not timed. Prints a table and
+writes --out (JSON). The machine is shared: the median frame is reported beside the mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", required=True, help="BOP dataset at 1280×720 (e.g. a held-out render).")
+    ap.add_argument("--views", type=int, default=30)
+    ap.add_argument("--posenet", default=None)
+    ap.add_argument("--detector", default=None, help="Student weights (default: the committed one, if any).")
+    ap.add_argument("--backend", default="onnx", help="PoseNet backend: onnx or torch.")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--teacher-masks", action="store_true",
+                    help="Time the student detector but feed the exact teacher's instances downstream (a student "
+                         "that finds every flower: realistic crop/orient/uplift load while the student is untrained).")
+    ap.add_argument("--out", default="runs/bench_estimator.json")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from flope.dataset import BopDataset
+    from flope.detect.teacher import ExactTeacher
+    from flope.errors import FlopeError
+    from flope.estimator import Estimator
+    from flope.pose.infer import DEFAULT_MODEL
+
+    ds = BopDataset(args.dataset)
+    views = [ds[i] for i in range(min(len(ds), args.views))]
+    est = Estimator.default(model=args.posenet or DEFAULT_MODEL, backend=args.backend, threads=args.threads)
+    det_name = "student (YOLO11n-seg, ONNX Runtime)"
+    try:
+        from flope.detect.detector import FlowerDetector
+
+        det = FlowerDetector(args.detector, backend="onnx", threads=args.threads)
+        detect = lambda v: det.detect(v.rgb)  # noqa: E731
+    except (FlopeError, FileNotFoundError, ImportError) as e:
+        teacher = ExactTeacher()
+        detect = teacher.label
+        det_name = f"exact teacher (no student: {str(e).splitlines()[0][:80]})"
+    rows = []
+    for k, v in enumerate(views[: args.warmup] + views):
+        t0 = time.perf_counter()
+        d = detect(v)
+        t1 = time.perf_counter()
+        if args.teacher_masks:
+            d = ExactTeacher().label(v)
+        t1b = time.perf_counter()
+        r = est.estimate(v.rgb, v.depth_m, v.K, v.world_from_camera, detections=d)
+        t2 = time.perf_counter() - (t1b - t1)  # the teacher lookup (if any) is not timed
+        if k >= args.warmup:
+            rows.append({"detect": (t1 - t0) * 1e3, **{s: r.timings_ms[s] for s in ("crop", "orient", "uplift")},
+                         "total": (t2 - t0) * 1e3, "flowers": len(r)})
+    keys = ["detect", "crop", "orient", "uplift", "total"]
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
+    med = {k: float(np.median([r[k] for r in rows])) for k in keys}
+    res = {"device": f"CPU, {os.cpu_count()} cores, threads={args.threads}", "resolution": [views[0].width, views[0].height],
+           "detector": det_name, "posenet": str(est.orienter.path), "posenet_backend": est.orienter.backend,
+           "teacher_masks_downstream": bool(args.teacher_masks), "frames": len(rows), "flowers_per_frame": float(np.mean([r["flowers"] for r in rows])),
+           "mean_ms": mean, "median_ms": med, "fps_mean": 1e3 / mean["total"], "fps_median": 1e3 / med["total"],
+           "load_average": os.getloadavg()}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    print(f"{res['resolution'][0]}×{res['resolution'][1]}, {len(rows)} frames, {res['flowers_per_frame']:.1f} flowers/frame, "
+          f"detector: {det_name}{' (teacher instances downstream)' if args.teacher_masks else ''}; "
+          f"PoseNet {est.orienter.backend}; load average {res['load_average'][0]:.1f}")
+    print("| stage | mean ms | median ms |\n|---|---|---|")
+    for k in keys:
+        print(f"| {k} | {mean[k]:.1f} | {med[k]:.1f} |")
+    print(f"FPS: {res['fps_mean']:.1f} (mean frame), {res['fps_median']:.1f} (median frame)")
+
+
+if __name__ == "__main__":
+    main()

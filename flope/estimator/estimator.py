@@ -1,0 +1,305 @@
+"""The flower pose estimator P(I, D): detect, crop, orient, uplift, to the world.
+
+    from flope.estimator import Estimator
+    est = Estimator.default(detector)              # committed PoseNet, ONNX Runtime
+    result = est(rgb, depth_m, K, world_from_camera)
+    for m in result.measurements: m.x_world_m, m.R_world_flower, m.depth_valid, m.position_cov_world
+
+Per detected flower (one :class:`FlowerMeasurement` each):
+
+1. **detect** — any ``detector(rgb)`` returning boxes (pixel-edge x1 y1 x2 y2), scores, 2D centres
+   and (N, H, W) bool masks at the image's resolution (:class:`flope.detect.Detections`, the
+   student :class:`flope.detect.FlowerDetector`), or detections passed in (the exact teacher).
+2. **crop** — a rectified crop per flower (:mod:`flope.pose.crops`), background masked black,
+   all crops of the frame in one batch.
+3. **orient** — PoseNet (:class:`flope.pose.infer.Orienter`, torch or ONNX Runtime) gives
+   ``R_crop_flower`` and the 2D centre's offset in the crop; ``R_camera_flower =
+   R_camera_crop R_crop_flower``. The centre used for the uplift is the network's refined
+   centre (``center_source="net"``) or the detector's (``"detector"``, default: as good, see Table I).
+4. **uplift** — the robust depth of the mask near the centre (:func:`flope.pose.uplift.mask_depth`,
+   z-depth unless ``depth.convention == "ray"``) lifts the centre to ``x_camera``; with too few
+   valid depth pixels the depth is flagged invalid and the position falls back to the
+   apparent size of the flower (``flower_radius_m`` prior), with a large covariance.
+   Finally ``world_from_camera`` maps pose and covariance to the world.
+5. **depth refinement of the orientation** (``orientation="depth+net"``, default): the flower
+   frame's z is the petal plane's normal (docs/conventions.md), which the depth measures: a PCA
+   plane through the mask's valid depth points (:func:`flope.pose.uplift.fit_petal_plane`)
+   gives the facing *axis*; its *sign* (front or back) comes from the cup of the petals (their
+   tips lean toward the facing side) when that is measurable, else from PoseNet. When the
+   fit is ill-conditioned or the depth invalid, PoseNet's rotation is used alone. The network's
+   own estimate is kept in ``R_camera_flower_net``.
+
+Uncertainty (for the filter): ``position_cov_camera`` propagates a pixel error of the centre
+(``sigma_center_px``) and a depth error ``sqrt(σ_D405(z)² + sigma_depth_bias_m²)`` (σ_D405 from
+:class:`flope.views.DepthSensorConfig`); size-based positions get ``size_rel_sigma`` × z in depth.
+``rot_sigma_deg``: a per-flower facing-direction error scale, the model's calibrated median
+validation error (from its JSON), scaled up for small masks (fewer pixels, less detail).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from ..geometry.rotations import project_to_so3
+from ..pose.crops import crop_point_to_image, extract_crops
+from ..pose.infer import DEFAULT_MODEL, Orienter
+from ..pose.uplift import DepthConfig, camera_to_world, fit_petal_plane, mask_depth, point_covariance, pixel_rays, uplift
+from ..views.depth_sensor import DepthSensorConfig
+
+
+class DetectionsLike(Protocol):
+    boxes: np.ndarray
+    scores: np.ndarray
+    centers: np.ndarray
+    masks: np.ndarray
+
+
+def detection_arrays(det: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes_xyxy, scores, centers_px, masks) of a detections object: flope's
+    :class:`~flope.detect.Detections` (``boxes``/``centers``) or any object with
+    ``boxes_xyxy``/``centers_px``."""
+    boxes = getattr(det, "boxes_xyxy", None)
+    if boxes is None:
+        boxes = getattr(det, "boxes")
+    centers = getattr(det, "centers_px", None)
+    if centers is None:
+        centers = getattr(det, "centers")
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    return boxes, np.asarray(det.scores, np.float64).reshape(-1), np.asarray(centers, np.float64).reshape(-1, 2), \
+        np.asarray(det.masks, bool)
+
+
+@dataclass
+class FlowerMeasurement:
+    """One detected flower in one frame (metres; OpenCV camera frame; world z up)."""
+
+    box_xyxy: np.ndarray
+    score: float
+    center_px: np.ndarray           # the centre used for the uplift
+    center_px_detector: np.ndarray
+    mask: np.ndarray                # (H, W) bool
+    R_camera_flower: np.ndarray
+    x_camera_m: np.ndarray
+    R_world_flower: np.ndarray
+    x_world_m: np.ndarray
+    depth_valid: bool
+    depth_m: float                  # z-depth of the centre used (NaN when nothing usable)
+    depth_source: str               # "center", "mask" (depth image) or "size" (apparent-size prior)
+    position_cov_camera: np.ndarray
+    position_cov_world: np.ndarray
+    rot_sigma_deg: float
+    R_camera_flower_net: np.ndarray | None = None  # PoseNet's own estimate (before the depth refinement)
+    orientation_source: str = "net"                 # "net" or "depth+net" (petal-plane normal, sign from PoseNet)
+
+    @property
+    def facing_camera(self) -> np.ndarray:
+        return self.R_camera_flower[:, 2]
+
+    @property
+    def facing_world(self) -> np.ndarray:
+        return self.R_world_flower[:, 2]
+
+    def world_from_flower(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R_world_flower, self.x_world_m
+        return T
+
+
+@dataclass
+class EstimatorResult:
+    measurements: list[FlowerMeasurement]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.measurements)
+
+
+@dataclass
+class EstimatorConfig:
+    center_source: str = "detector"      # "detector" (mask core centre) or "net" (PoseNet's refined centre; measured no better)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    sensor: DepthSensorConfig = field(default_factory=DepthSensorConfig)
+    # apparent-size prior when the depth is invalid: calibrate_flower_radius() on the default
+    # plant's training render (median z·a/f of 1481 well-visible flowers; relative MAD 0.15)
+    flower_radius_m: float = 0.0149
+    size_rel_sigma: float = 0.2
+    sigma_center_px: float = 3.0         # at 1280×720; scaled with image width
+    sigma_depth_bias_m: float = 0.003
+    min_score: float = 0.0
+    rot_sigma_deg: float | None = None   # None: from the model's validation metrics (median error)
+    orientation: str = "depth+net"       # "net": PoseNet only; "depth+net": petal-plane normal from the depth
+    plane_max_planarity: float = 0.2     # λ_min/λ_mid above this: the plane fit is not trusted
+    plane_rot_sigma_deg: float = 4.0     # facing error of the plane fit (default-plant val views: mean 3.8°)
+    cup_min_m: float = 5e-5              # petal-cup strength (m) from which the depth decides front / back (tuned on default-plant val views)
+
+
+class Estimator:
+    """P(I, D): see the module doc. ``detector``: ``rgb -> detections`` (may be None when
+    detections are always passed to :meth:`estimate`)."""
+
+    def __init__(self, orienter: Orienter, detector: Callable | None = None, config: EstimatorConfig = EstimatorConfig()):
+        if config.orientation not in ("net", "depth+net"):
+            raise ValueError(f"orientation must be 'net' or 'depth+net', got {config.orientation!r}")
+        if config.center_source not in ("net", "detector"):
+            raise ValueError(f"center_source must be 'net' or 'detector', got {config.center_source!r}")
+        self.orienter, self.detector, self.config = orienter, detector, config
+        rs = config.rot_sigma_deg
+        if rs is None:
+            val = (orienter.meta or {}).get("val", {}) or {}
+            rs = float(val.get("rot_median_deg") or 15.0)
+        self._rot_sigma = rs
+
+    @classmethod
+    def default(cls, detector: Callable | None = None, model: str | Path = DEFAULT_MODEL, backend: str = "auto",
+                threads: int | None = None, config: EstimatorConfig = EstimatorConfig()) -> "Estimator":
+        return cls(Orienter.load(model, backend=backend, threads=threads), detector, config)
+
+    def __call__(self, rgb, depth_m, K, world_from_camera, detections=None) -> EstimatorResult:
+        return self.estimate(rgb, depth_m, K, world_from_camera, detections)
+
+    def estimate(self, rgb: np.ndarray, depth_m: np.ndarray | None, K: np.ndarray, world_from_camera: np.ndarray,
+                 detections=None) -> EstimatorResult:
+        """``rgb`` (H, W, 3) uint8 RGB; ``depth_m`` (H, W) float metres (0 = invalid; the depth
+        convention is ``config.depth.convention``; None = no depth image: sizes only); ``K`` 3×3;
+        ``world_from_camera`` 4×4. ``detections``: skip the detector and use these."""
+        cfg = self.config
+        t = {}
+        t0 = time.perf_counter()
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb: expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+        K = np.asarray(K, np.float64)
+        T = np.asarray(world_from_camera, np.float64)
+        if K.shape != (3, 3) or T.shape != (4, 4):
+            raise ValueError(f"K must be 3×3 and world_from_camera 4×4, got {K.shape} and {T.shape}")
+        if depth_m is not None and np.asarray(depth_m).shape != rgb.shape[:2]:
+            raise ValueError(f"depth_m: shape {np.asarray(depth_m).shape} differs from the image's {rgb.shape[:2]}")
+        if detections is None:
+            if self.detector is None:
+                raise ValueError("no detector configured: pass detections=")
+            detections = self.detector(rgb)
+        boxes, scores, centers_det, masks = detection_arrays(detections)
+        keep = scores >= cfg.min_score
+        if not keep.all():  # (indexing copies the full-resolution masks: only when needed)
+            boxes, scores, centers_det, masks = boxes[keep], scores[keep], centers_det[keep], masks[keep]
+        t1 = time.perf_counter()
+        t["detect"] = (t1 - t0) * 1e3
+        n = len(boxes)
+        S = self.orienter.crop_size
+        crops = extract_crops(rgb, masks, boxes, K, S, self.orienter.crop_margin)
+        t2 = time.perf_counter()
+        t["crop"] = (t2 - t1) * 1e3
+        R_crop_flower, off = self.orienter.predict(crops.images) if n else (np.zeros((0, 3, 3)), np.zeros((0, 2)))
+        R_cam = project_to_so3(crops.R_camera_crop @ R_crop_flower) if n else np.zeros((0, 3, 3))
+        t3 = time.perf_counter()
+        t["orient"] = (t3 - t2) * 1e3
+        centers_net = crop_point_to_image(crops.H, (S - 1) / 2.0 + off * (S / 2.0)) if n else np.zeros((0, 2))
+        use = centers_net if cfg.center_source == "net" else centers_det
+        # a refined centre that left its box (a bad prediction) falls back to the detector's
+        bad = ~np.all(np.isfinite(use), axis=1) | (use[:, 0] < boxes[:, 0] - 1) | (use[:, 0] > boxes[:, 2]) | \
+            (use[:, 1] < boxes[:, 1] - 1) | (use[:, 1] > boxes[:, 3])
+        use = np.where(bad[:, None], centers_det, use)
+        h, w = rgb.shape[:2]
+        px_scale = w / 1280.0
+        sigma_px = cfg.sigma_center_px * px_scale
+        sensor = cfg.sensor.scaled_to(w)
+        out = []
+        for i in range(n):
+            bx0, by0 = int(max(0, np.floor(boxes[i, 0]) - 1)), int(max(0, np.floor(boxes[i, 1]) - 1))
+            bx1, by1 = int(min(w, np.ceil(boxes[i, 2]) + 1)), int(min(h, np.ceil(boxes[i, 3]) + 1))
+            m_roi = masks[i][by0:by1, bx0:bx1]
+            md = mask_depth(depth_m, masks[i], use[i], cfg.depth, boxes[i]) if depth_m is not None else None
+            if md is not None and md.valid:
+                z = md.depth_m
+                if cfg.depth.convention == "ray":
+                    r = pixel_rays(use[i], K)
+                    z = md.depth_m / float(np.linalg.norm(r))
+                x_cam = uplift(use[i], z, K, "z")
+                sig_z = float(np.hypot(sensor.sigma_m(z), cfg.sigma_depth_bias_m))
+                valid, src = True, md.source
+            else:
+                z = self._depth_from_size(m_roi, K)
+                x_cam = uplift(use[i], z, K, "z") if np.isfinite(z) else np.full(3, np.nan)
+                sig_z = cfg.size_rel_sigma * z if np.isfinite(z) else np.inf
+                valid, src = False, "size"
+            cov = point_covariance(use[i], z, K, sigma_px, sig_z) if np.isfinite(z) else np.full((3, 3), np.inf)
+            npx = float(m_roi.sum())
+            rot_sigma = self._rot_sigma * float(np.clip(np.sqrt(2000.0 * px_scale ** 2 / max(npx, 1.0)), 1.0, 3.0))
+            R_c, o_src = R_cam[i], "net"
+            if cfg.orientation == "depth+net" and depth_m is not None and valid:
+                pf = fit_petal_plane(depth_m, masks[i], K, cfg.depth, boxes[i], max_planarity=cfg.plane_max_planarity)
+                if pf.valid:
+                    z_net = R_cam[i][:, 2]
+                    if pf.cup_m >= cfg.cup_min_m and pf.cup_sign != 0:
+                        nrm = pf.cup_sign * pf.normal       # the cupped petals open toward the facing side
+                    else:
+                        nrm = pf.normal if float(pf.normal @ z_net) >= 0 else -pf.normal
+                    R_c = _min_rotation(z_net, nrm) @ R_cam[i]
+                    o_src, rot_sigma = "depth+net", cfg.plane_rot_sigma_deg
+            R_w = T[:3, :3] @ R_c
+            out.append(FlowerMeasurement(
+                box_xyxy=boxes[i], score=float(scores[i]), center_px=use[i], center_px_detector=centers_det[i],
+                mask=masks[i], R_camera_flower=R_c, x_camera_m=x_cam, R_world_flower=R_w,
+                x_world_m=camera_to_world(T, x_cam), depth_valid=valid, depth_m=float(z), depth_source=src,
+                position_cov_camera=cov, position_cov_world=T[:3, :3] @ cov @ T[:3, :3].T, rot_sigma_deg=rot_sigma,
+                R_camera_flower_net=R_cam[i], orientation_source=o_src))
+        t4 = time.perf_counter()
+        t["uplift"] = (t4 - t3) * 1e3
+        t["total"] = (t4 - t0) * 1e3
+        return EstimatorResult(out, t)
+
+    def _depth_from_size(self, mask: np.ndarray, K: np.ndarray) -> float:
+        a = apparent_radius_px(mask)
+        f = 0.5 * (K[0, 0] + K[1, 1])
+        return float(f * self.config.flower_radius_m / a) if np.isfinite(a) else float("nan")
+
+
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking unit vector ``a`` to unit vector ``b`` (Rodrigues; 180° about
+    an axis orthogonal to ``a`` when they are opposite)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1 + 1e-9:
+        ax = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        ax /= np.linalg.norm(ax)
+        return 2 * np.outer(ax, ax) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def apparent_radius_px(mask: np.ndarray) -> float:
+    """A flower's apparent radius from its mask: a disc of radius r images to an ellipse whose
+    semi-major axis is ≈ f r / z, and a filled ellipse's semi-major axis is 2 sqrt(λ_max) of
+    its pixel covariance. NaN for masks under 5 pixels."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 5:
+        return float("nan")
+    c = np.cov(np.stack([xs, ys]).astype(np.float64))
+    return float(2.0 * np.sqrt(max(np.linalg.eigvalsh(c).max(), 1e-6)))
+
+
+def calibrate_flower_radius(dataset, min_visib_fract: float = 0.8, min_px: int = 60, max_views: int | None = None) -> dict:
+    """The effective flower radius ``z · a_px / f`` (median over well-visible flowers of a BOP
+    dataset) for :attr:`EstimatorConfig.flower_radius_m`, the apparent-size depth fallback."""
+    if isinstance(dataset, (str, Path)):
+        from ..dataset import BopDataset
+
+        dataset = BopDataset(dataset)
+    r = []
+    n = len(dataset) if max_views is None else min(len(dataset), max_views)
+    for i in range(n):
+        v = dataset[i]
+        f = 0.5 * (v.K[0, 0] + v.K[1, 1])
+        for g in v.gts:
+            if g.visib_fract >= min_visib_fract and g.px_count_visib >= min_px:
+                a = apparent_radius_px(v.flower_id_map == g.flower_id)
+                if np.isfinite(a):
+                    r.append(g.t_camera_flower_m[2] * a / f)
+    r = np.asarray(r)
+    return {"n": int(len(r)), "radius_m": float(np.median(r)) if len(r) else None,
+            "rel_spread": float(np.median(np.abs(r / np.median(r) - 1))) if len(r) else None}

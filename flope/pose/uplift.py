@@ -1,0 +1,205 @@
+"""Depth uplift: a pixel and a depth -> a 3D point in the camera frame, then the world.
+
+Two depth conventions (docs/conventions.md), always named:
+
+- **z-depth** (RealSense, flope's renderer and simulated D405): the point's camera-frame z,
+  ``x = D · K^{-1} ũ``.
+- **ray depth** (FloPE's Eq. 2): distance along the pixel's ray, ``x = D · K^{-1} ũ / ||K^{-1} ũ||``.
+
+The depth of a flower is a robust statistic (median) of the valid depth pixels of its instance
+mask, eroded (edges of a stereo depth map are unreliable) and restricted to the sensor range;
+pixels near the flower's 2D centre are preferred (the flower origin is the pistil, the centre
+of the mask). Too few valid pixels marks the depth **invalid** (``valid=False``); nothing
+raises on bad depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+DEPTH_CONVENTIONS = ("z", "ray")
+
+
+def pixel_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(..., 2) pixels -> (..., 3) ``K^{-1} ũ`` (z component 1)."""
+    uv = np.asarray(uv, np.float64)
+    K = np.asarray(K, np.float64)
+    x = (uv[..., 0] - K[0, 2] - K[0, 1] * (uv[..., 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
+    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+    return np.stack([x, y, np.ones_like(x)], axis=-1)
+
+
+def uplift(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, convention: str = "z") -> np.ndarray:
+    """(..., 2) pixels and (...) depths (metres, ``convention`` "z" or "ray") -> (..., 3) camera points."""
+    if convention not in DEPTH_CONVENTIONS:
+        raise ValueError(f"depth convention must be one of {DEPTH_CONVENTIONS}, got {convention!r}")
+    r = pixel_rays(uv, K)
+    d = np.asarray(depth, np.float64)[..., None]
+    if convention == "ray":
+        r = r / np.linalg.norm(r, axis=-1, keepdims=True)
+    return d * r
+
+
+def ray_depth_to_z(uv: np.ndarray, ray_depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    r = pixel_rays(uv, K)
+    return np.asarray(ray_depth, np.float64) / np.linalg.norm(r, axis=-1)
+
+
+def camera_to_world(world_from_camera: np.ndarray, p_camera: np.ndarray) -> np.ndarray:
+    T = np.asarray(world_from_camera, np.float64)
+    return np.asarray(p_camera, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+@dataclass
+class MaskDepth:
+    """A flower's depth from its mask: ``depth_m`` (NaN when invalid), ``valid``, ``n_valid``
+    pixels used, ``mad_m`` (median absolute deviation of those pixels), ``source``
+    ("center", "mask" or "none")."""
+
+    depth_m: float
+    valid: bool
+    n_valid: int
+    mad_m: float
+    source: str
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """How a flower's depth is read from a depth image (metres)."""
+
+    min_depth_m: float = 0.07
+    max_depth_m: float = 0.50
+    erode_px: int = 3            # at 1280×720; capped for small masks
+    min_pixels: int = 15         # fewer valid pixels -> depth invalid
+    center_radius_frac: float = 0.35  # the central disc: this fraction of the mask's equivalent radius
+    min_center_pixels: int = 8
+    convention: str = "z"
+
+
+def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | None = None,
+               config: DepthConfig = DepthConfig(), box_xyxy: np.ndarray | None = None) -> MaskDepth:
+    """Robust depth of one flower (see module doc). ``depth_m``: H×W float metres, 0 = invalid,
+    in ``config.convention``; ``mask``: H×W bool instance mask; ``center_uv``: its 2D centre;
+    ``box_xyxy``: optional pixel-edge box known to contain the mask (only that region is read)."""
+    h, w = mask.shape
+    ox = oy = 0
+    if box_xyxy is not None:
+        bx0, by0 = int(max(0, np.floor(box_xyxy[0]) - 1)), int(max(0, np.floor(box_xyxy[1]) - 1))
+        bx1, by1 = int(min(w, np.ceil(box_xyxy[2]) + 1)), int(min(h, np.ceil(box_xyxy[3]) + 1))
+        mask, depth_m, ox, oy = mask[by0:by1, bx0:bx1], depth_m[by0:by1, bx0:bx1], bx0, by0
+        if center_uv is not None:
+            center_uv = np.asarray(center_uv, np.float64) - [ox, oy]
+        h, w = mask.shape
+    if box_xyxy is None:
+        ys, xs = np.nonzero(mask)
+        if len(xs) == 0:
+            return MaskDepth(float("nan"), False, 0, float("nan"), "none")
+        x0, x1 = max(0, xs.min() - 1), min(w, xs.max() + 2)
+        y0, y1 = max(0, ys.min() - 1), min(h, ys.max() + 2)
+        mask, depth_m = mask[y0:y1, x0:x1], depth_m[y0:y1, x0:x1]
+        if center_uv is not None:
+            center_uv = np.asarray(center_uv, np.float64) - [x0, y0]
+    n_px = int(np.count_nonzero(mask))
+    if n_px == 0:
+        return MaskDepth(float("nan"), False, 0, float("nan"), "none")
+    m = mask.astype(np.uint8)
+    d = np.asarray(depth_m, np.float32)
+    r_eq = np.sqrt(n_px / np.pi)
+    k = int(min(config.erode_px, max(0, np.floor(r_eq / 4))))
+    if k > 0:
+        m = cv2.erode(m, np.ones((2 * k + 1, 2 * k + 1), np.uint8))
+    ok = (m > 0) & (d >= config.min_depth_m) & (d <= config.max_depth_m)  # NaN fails both comparisons
+    ys, xs = np.nonzero(ok)
+    vals_all = d[ys, xs]
+    if center_uv is not None and np.all(np.isfinite(center_uv)):
+        rc = max(2.0, config.center_radius_frac * r_eq)
+        near = ((xs - center_uv[0]) ** 2 + (ys - center_uv[1]) ** 2) <= rc * rc
+        vals = vals_all[near]
+        if len(vals) >= config.min_center_pixels:
+            med = float(np.median(vals))
+            return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "center")
+    vals = vals_all
+    if len(vals) < config.min_pixels:
+        return MaskDepth(float("nan"), False, int(len(vals)), float("nan"), "none")
+    med = float(np.median(vals))
+    return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "mask")
+
+
+def point_covariance(uv: np.ndarray, z: float, K: np.ndarray, sigma_px: float, sigma_z: float) -> np.ndarray:
+    """3×3 camera-frame covariance of ``x = z K^{-1} ũ`` from independent pixel noise
+    ``sigma_px`` (both axes) and z-depth noise ``sigma_z`` (first-order propagation)."""
+    r = pixel_rays(uv, K)
+    J = np.stack([np.array([z / K[0, 0], 0.0, 0.0]), np.array([0.0, z / K[1, 1], 0.0]), r], axis=1)
+    return J @ np.diag([sigma_px ** 2, sigma_px ** 2, sigma_z ** 2]) @ J.T
+
+
+@dataclass
+class PlaneFit:
+    """The petal plane of a flower from its depth pixels: unit ``normal`` (camera frame, sign
+    arbitrary), ``planarity`` = λ_min / λ_mid of the 3D points' covariance (0 = a perfect
+    plane), ``extent_m`` = sqrt(λ_mid), ``n_points``; ``valid`` when well conditioned.
+
+    ``cup_sign`` (±1) and ``cup_m``: the petals are cupped (their tips lean toward the facing
+    direction), so the height above the plane grows with the distance from the flower's axis;
+    the fitted ``h = a + b·u + c·v + k·(u² + v²)`` gives the facing direction
+    ``sign(k) · normal``, trusted when ``cup_m = |k|·λ_mid`` (metres) is large enough."""
+
+    normal: np.ndarray
+    planarity: float
+    extent_m: float
+    n_points: int
+    valid: bool
+    cup_sign: float = 0.0
+    cup_m: float = 0.0
+
+
+def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config: DepthConfig = DepthConfig(),
+                    box_xyxy: np.ndarray | None = None, min_points: int = 30, max_planarity: float = 0.2,
+                    min_extent_m: float = 0.002, erode_px: int = 1) -> PlaneFit:
+    """PCA plane of a flower's valid depth pixels (eroded mask, sensor range, within 4 MAD +
+    1 cm of the median depth), back-projected with ``K`` (z-depth, or ray depth per
+    ``config.convention``). The flower frame's z axis is the petal plane's normal
+    (docs/conventions.md), so this measures the facing axis up to its sign."""
+    h, w = mask.shape
+    ox = oy = 0
+    if box_xyxy is not None:
+        ox, oy = int(max(0, np.floor(box_xyxy[0]) - 1)), int(max(0, np.floor(box_xyxy[1]) - 1))
+        x1, y1 = int(min(w, np.ceil(box_xyxy[2]) + 1)), int(min(h, np.ceil(box_xyxy[3]) + 1))
+        mask, depth_m = mask[oy:y1, ox:x1], depth_m[oy:y1, ox:x1]
+    bad = PlaneFit(np.array([0.0, 0.0, -1.0]), float("nan"), 0.0, 0, False)
+    m = mask.astype(np.uint8)
+    n_px = int(m.sum())
+    if n_px < min_points:
+        return bad
+    k = int(min(erode_px, max(0, np.floor(np.sqrt(n_px / np.pi) / 4))))
+    if k > 0:
+        m = cv2.erode(m, np.ones((2 * k + 1, 2 * k + 1), np.uint8))
+    d = np.asarray(depth_m, np.float32)
+    ok = (m > 0) & (d >= config.min_depth_m) & (d <= config.max_depth_m) & np.isfinite(d)
+    ys, xs = np.nonzero(ok)
+    if len(xs) < min_points:
+        return bad
+    z = d[ys, xs].astype(np.float64)
+    med = np.median(z)
+    keep = np.abs(z - med) < 4 * np.median(np.abs(z - med)) + 0.01
+    if keep.sum() < min_points:
+        return bad
+    uv = np.stack([xs[keep] + ox, ys[keep] + oy], 1).astype(np.float64)
+    r = pixel_rays(uv, K)
+    if config.convention == "ray":
+        r = r / np.linalg.norm(r, axis=1, keepdims=True)
+    P = r * z[keep, None]
+    Q = P - P.mean(axis=0)
+    ev, V = np.linalg.eigh(np.cov(Q.T))
+    ev = np.maximum(ev, 0.0)
+    planarity = float(ev[0] / max(ev[1], 1e-18))
+    extent = float(np.sqrt(ev[1]))
+    valid = planarity < max_planarity and extent >= min_extent_m
+    n = V[:, 0]
+    hgt, u, v = Q @ n, Q @ V[:, 1], Q @ V[:, 2]
+    A = np.stack([np.ones_like(u), u, v, u * u + v * v], axis=1)
+    kq = float(np.linalg.lstsq(A, hgt, rcond=None)[0][3])
+    return PlaneFit(n, planarity, extent, int(keep.sum()), bool(valid), float(np.sign(kq)), abs(kq) * float(ev[1]))

@@ -1,0 +1,142 @@
+"""The estimator P(I, D): geometry with a stub orienter; the committed models on a rendered view."""
+
+import numpy as np
+import pytest
+
+from flope.detect.types import Detections
+from flope.estimator import Estimator, EstimatorConfig
+from flope.pose.infer import DEFAULT_MODEL, Orienter
+from flope.pose.model import PoseNetConfig
+from flope.pose.rotations import minimal_rotation_np
+
+
+class StubOrienter(Orienter):
+    """Predicts 'facing the crop camera' (z = -crop z) and a zero centre offset."""
+
+    def __init__(self):
+        super().__init__(PoseNetConfig(crop_size=32), "stub", meta={"val": {"rot_median_deg": 10.0}})
+
+    def predict(self, images):
+        R = np.tile(np.diag([1.0, -1.0, -1.0]), (len(images), 1, 1))
+        return R, np.zeros((len(images), 2))
+
+
+def _scene(h=240, w=320):
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    yy, xx = np.mgrid[:h, :w]
+    m1 = (xx - 100) ** 2 + (yy - 80) ** 2 <= 15 ** 2
+    m2 = (xx - 230) ** 2 + (yy - 150) ** 2 <= 10 ** 2
+    depth = np.zeros((h, w), np.float32)
+    depth[m1] = 0.30
+    depth[m2] = 0.90                        # beyond the D405 range: invalid
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[m1 | m2] = 230
+    masks = np.stack([m1, m2])
+    boxes = np.array([[85, 65, 116, 96], [220, 140, 241, 161]], np.float32)
+    det = Detections(boxes, np.array([0.9, 0.8]), np.array([[100.0, 80.0], [230.0, 150.0]]), masks, (h, w))
+    return rgb, depth, K, det
+
+
+def test_estimator_geometry_with_stub_orienter():
+    rgb, depth, K, det = _scene()
+    T = np.eye(4)
+    T[:3, :3] = minimal_rotation_np(np.array([0, 0, 1.0]), np.array([0, 1.0, 0]))
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    est = Estimator(StubOrienter(), detector=lambda im: det,
+                    config=EstimatorConfig(center_source="detector", orientation="net"))
+    res = est(rgb, depth, K, T)
+    assert len(res) == 2 and set(res.timings_ms) >= {"detect", "crop", "orient", "uplift", "total"}
+    a, b = res.measurements
+    # flower 1: centre pixel (100, 80) at z = 0.3 -> x = 0.3 * K^-1 (100, 80, 1)
+    expect = 0.3 * np.array([(100 - 159.5) / 300, (80 - 119.5) / 300, 1.0])
+    np.testing.assert_allclose(a.x_camera_m, expect, atol=1e-6)
+    np.testing.assert_allclose(a.x_world_m, T[:3, :3] @ expect + T[:3, 3], atol=1e-9)
+    assert a.depth_valid and a.depth_source == "center"
+    # orientation: facing the crop camera, i.e. against the ray through the box centre
+    ray = np.linalg.inv(K) @ np.array([100.0, 80.0, 1.0])
+    np.testing.assert_allclose(a.facing_camera, -ray / np.linalg.norm(ray), atol=1e-6)
+    np.testing.assert_allclose(a.R_world_flower, T[:3, :3] @ a.R_camera_flower, atol=1e-12)
+    assert np.allclose(a.position_cov_camera, a.position_cov_camera.T) and np.all(np.linalg.eigvalsh(a.position_cov_camera) > 0)
+    # flower 2: depth beyond range -> flagged invalid, position from the apparent size, large covariance
+    assert not b.depth_valid and b.depth_source == "size" and np.all(np.isfinite(b.x_camera_m))
+    assert b.position_cov_camera[2, 2] > 100 * a.position_cov_camera[2, 2]
+    # depth refinement: the disc's depth is the plane z = 0.3, so its normal is the optical axis,
+    # signed toward PoseNet's facing (the camera)
+    est_d = Estimator(StubOrienter(), detector=lambda im: det, config=EstimatorConfig(center_source="detector"))
+    a2, b2 = est_d(rgb, depth, K, T).measurements
+    assert a2.orientation_source == "depth+net" and b2.orientation_source == "net"
+    np.testing.assert_allclose(a2.facing_camera, [0.0, 0.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(a2.R_camera_flower_net, a.R_camera_flower, atol=1e-12)
+    # no depth image at all, and no detections: no crash
+    assert not est(rgb, None, K, T).measurements[0].depth_valid
+    empty = Detections.empty(*rgb.shape[:2])
+    assert len(est.estimate(rgb, depth, K, T, detections=empty)) == 0
+    with pytest.raises(ValueError):
+        est(rgb[..., 0], depth, K, T)
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="no committed PoseNet")
+def test_committed_models_on_a_rendered_held_out_view():
+    from flope.dataset.bop import view_ground_truth
+    from flope.detect.teacher import ExactTeacher
+    from flope.geometry.camera import d405_color_camera
+    from flope.plant import make_held_out_plant
+    from flope.render import prepare_gaussians, rasterize
+    from flope.views.depth_sensor import DepthSensorConfig, simulate_depth
+    from flope.geometry.rotations import look_at_world_from_camera
+
+    scene = make_held_out_plant(1)
+    cam = d405_color_camera(640, 360)
+    # a view 0.3 m in front of a flower, looking at it
+    f = scene.flowers[3]
+    T = look_at_world_from_camera(f.position_world + 0.3 * f.facing_world, f.position_world)
+    out = rasterize(prepare_gaussians(scene.gaussians), cam, T)
+    rgb = (np.clip(out.rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+    depth = simulate_depth(out.depth, np.random.default_rng(0), DepthSensorConfig().scaled_to(640))
+
+    class V:
+        flower_id_map = out.flower_id
+
+    det = ExactTeacher().label(V)
+    assert len(det) >= 1
+    est = Estimator.default(backend="onnx", threads=1)
+    res = est.estimate(rgb, depth, cam.K, T, detections=det)
+    assert len(res) == len(det)
+    gts = {g["flower_id"]: g for g in view_ground_truth(scene.flowers, T, cam.K, 640, 360, out.flower_id, {})}
+    ids = [int(np.bincount(out.flower_id[m.mask]).argmax()) for m in res.measurements]
+    t_err, r_err = [], []
+    for fid, m in zip(ids, res.measurements):
+        if m.mask.sum() < 150 or not m.depth_valid:
+            continue
+        fl = scene.flower(fid)
+        t_err.append(np.linalg.norm(m.x_world_m - fl.position_world))
+        r_err.append(np.degrees(np.arccos(np.clip(m.facing_world @ fl.facing_world, -1, 1))))
+    assert len(t_err) >= 1, gts.keys()
+    assert np.median(t_err) < 0.02, t_err
+    assert np.median(r_err) < 30.0, r_err
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="no committed PoseNet")
+def test_table1_cli_on_two_rendered_views(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from flope.estimator.cli import eval_app
+    from flope.plant import make_held_out_plant
+    from flope.scene import save_scene
+
+    save_scene(tmp_path / "scene", make_held_out_plant(1))
+    import typer
+
+    parent = typer.Typer()
+    parent.add_typer(eval_app, name="eval")
+    parent.command("other")(lambda: None)
+    r = CliRunner().invoke(parent, ["eval", str(tmp_path / "scene"), "--out", str(tmp_path / "t1"), "--views", "2",
+                                      "--width", "320", "--height", "180", "--paths", "teacher"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "t1" / "table1.json").read_text())
+    t = rep["paths"]["teacher"]
+    assert t["n_views"] == 2 and t["model_mb"] < 50
+    assert "3D translation error" in r.output and "paper: student" in r.output
+    assert (tmp_path / "t1" / "hist_rotation.png").exists() and (tmp_path / "t1" / "table1.md").exists()

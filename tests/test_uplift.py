@@ -1,0 +1,90 @@
+"""Depth uplift: both depth conventions against hand-computed points; invalid depth flagged."""
+
+import numpy as np
+import pytest
+
+from flope.pose.uplift import DepthConfig, camera_to_world, mask_depth, point_covariance, ray_depth_to_z, uplift
+
+K = np.array([[600.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def test_z_depth_hand_computed():
+    # pixel (920, 740) at z = 0.5: x = (920-320)/600*0.5 = 0.5, y = (740-240)/500*0.5 = 0.5
+    np.testing.assert_allclose(uplift(np.array([920.0, 740.0]), 0.5, K, "z"), [0.5, 0.5, 0.5])
+    np.testing.assert_allclose(uplift(np.array([320.0, 240.0]), 0.3, K, "z"), [0.0, 0.0, 0.3])
+
+
+def test_ray_depth_hand_computed():
+    # same ray (1, 1, 1)/sqrt(3); ray depth sqrt(3)*0.5 is the point (0.5, 0.5, 0.5)
+    np.testing.assert_allclose(uplift(np.array([920.0, 740.0]), np.sqrt(3) * 0.5, K, "ray"), [0.5, 0.5, 0.5])
+    # ray depth 1 along (3, 4, 12)/13: pixel u = 320 + 600*3/12 = 470, v = 240 + 500*4/12
+    p = uplift(np.array([470.0, 240.0 + 500 * 4 / 12]), 1.0, K, "ray")
+    np.testing.assert_allclose(p, np.array([3.0, 4.0, 12.0]) / 13.0)
+    assert np.isclose(ray_depth_to_z(np.array([470.0, 240.0 + 500 * 4 / 12]), 1.0, K), 12 / 13)
+    with pytest.raises(ValueError):
+        uplift(np.array([0.0, 0.0]), 1.0, K, "euclid")
+
+
+def test_world_frame():
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    np.testing.assert_allclose(camera_to_world(T, np.array([1.0, 0.0, 0.5])), [1.0, 3.0, 3.5])
+
+
+def _disc(h=120, w=160, c=(80, 60), r=20):
+    yy, xx = np.mgrid[:h, :w]
+    return (xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= r * r
+
+
+def test_mask_depth_robust_and_invalid_flagged():
+    rng = np.random.default_rng(0)
+    m = _disc()
+    d = np.zeros(m.shape, np.float32)
+    d[m] = 0.3 + rng.normal(0, 0.001, m.sum())
+    d[m & (rng.random(m.shape) < 0.1)] = 0.05          # outliers below range
+    d[m & (rng.random(m.shape) < 0.05)] = 2.0          # outliers beyond range
+    md = mask_depth(d, m, np.array([80.0, 60.0]))
+    assert md.valid and md.source == "center" and abs(md.depth_m - 0.3) < 0.002
+    md = mask_depth(d, m, None)
+    assert md.valid and md.source == "mask" and abs(md.depth_m - 0.3) < 0.002
+    # all depth beyond the sensor range (D405: 0.5 m) -> invalid, never a crash
+    md = mask_depth(np.full(m.shape, 0.8, np.float32), m, np.array([80.0, 60.0]))
+    assert not md.valid and np.isnan(md.depth_m) and md.source == "none"
+    # too few valid pixels -> invalid
+    d2 = np.zeros(m.shape, np.float32)
+    d2[60, 78:83] = 0.3
+    assert not mask_depth(d2, m, np.array([80.0, 60.0]), DepthConfig(min_pixels=15, min_center_pixels=8)).valid
+    # empty mask, NaN centre: invalid, no crash
+    assert not mask_depth(d, np.zeros_like(m), np.array([np.nan, np.nan])).valid
+    d3 = d.copy()
+    d3[m] = np.nan
+    assert not mask_depth(d3, m, np.array([80.0, 60.0])).valid
+
+
+def test_point_covariance_grows_with_depth():
+    c1 = point_covariance(np.array([320.0, 240.0]), 0.2, K, 2.0, 0.001)
+    c2 = point_covariance(np.array([320.0, 240.0]), 0.4, K, 2.0, 0.004)
+    assert np.allclose(c1, c1.T) and np.all(np.linalg.eigvalsh(c1) > 0)
+    assert np.isclose(c1[0, 0], (0.2 * 2 / 600) ** 2) and np.isclose(c1[2, 2], 0.001 ** 2)
+    assert c2[0, 0] > c1[0, 0] and c2[2, 2] > c1[2, 2]
+
+
+def test_petal_plane_fit_recovers_a_tilted_plane():
+    from flope.pose.uplift import fit_petal_plane, pixel_rays
+
+    h, w = 240, 320
+    n = np.array([0.3, -0.2, -1.0])
+    n /= np.linalg.norm(n)
+    p0 = np.array([0.0, 0.0, 0.3])
+    yy, xx = np.mgrid[:h, :w]
+    r = pixel_rays(np.stack([xx, yy], -1).astype(float), K)
+    z = (p0 @ n) / (r @ n)                                   # ray-plane intersection, z-depth
+    m = _disc(h, w, c=(160, 120), r=40)
+    rng = np.random.default_rng(0)
+    depth = np.where(m, z + rng.normal(0, 0.0005, z.shape), 0).astype(np.float32)
+    pf = fit_petal_plane(depth, m, K)
+    assert pf.valid and pf.planarity < 0.05
+    assert abs(abs(pf.normal @ n) - 1) < 1e-3
+    # no valid depth: not valid, no crash
+    assert not fit_petal_plane(np.zeros_like(depth), m, K).valid
