@@ -140,3 +140,25 @@ def test_contact_sheet(toy_scene_dir, tmp_path):
     # blue facing axes were drawn (pure-ish blue pixels exist)
     b, g, r = img[..., 0].astype(int), img[..., 1].astype(int), img[..., 2].astype(int)
     assert ((b > 200) & (r < 80) & (g < 120)).sum() > 10
+
+
+def test_unoccluded_counts_match_flowers_rendered_alone(toy_scene_dir, tmp_path):
+    from flope.dataset import bop
+    from flope.dataset.render_job import ViewRenderer
+    from flope.render import rasterize
+    from flope.scene import load_scene
+    from flope.views import sample_view_poses
+
+    scene = load_scene(toy_scene_dir)
+    cfg = small_cfg(width=320, height=240)
+    vr = ViewRenderer(scene, cfg, tmp_path)
+    checked = 0
+    for T in sample_view_poses(scene, 6, seed=11, config=cfg.sampler):
+        out = rasterize(vr.prepared, vr.cam, T)
+        listed = bop.view_ground_truth(scene.flowers, T, vr.cam.K, 320, 240, out.flower_id, {})
+        fast = vr.unoccluded_counts(listed, T)
+        for g in listed:
+            alone = vr.px_count_all(g["flower_id"], g["bbox_obj"], T)
+            assert abs(fast[g["flower_id"]] - alone) <= max(3, 0.02 * alone), (g["flower_id"], fast, alone)
+            checked += 1
+    assert checked >= 6

@@ -217,3 +217,25 @@ def test_gsplat_backend_matches_numba():
     assert np.abs(a.rgb - b.rgb).mean() < 0.01 and np.abs(a.alpha - b.alpha).mean() < 0.01
     solid = (a.alpha > 0.9) & (b.alpha > 0.9)
     assert np.mean(a.flower_id[solid] == b.flower_id[solid]) > 0.8
+
+
+@pytest.mark.parametrize("backend", ["numba", "reference"])
+def test_crop_camera_renders_the_same_pixels_as_the_full_image(backend):
+    """A camera whose principal point is shifted (a crop of the image) sees exactly what the
+    full camera sees there: the EWA Jacobian clamp follows the image's own extent (gsplat)."""
+    rng = np.random.default_rng(5)
+    cloud = random_cloud(rng, 300, sh_degree=1, spread=0.3)
+    full = PinholeCamera(96, 72, 80.0, 80.0, 47.5, 35.5)
+    T = look_at_world_from_camera([0.0, -0.9, 0.3], [0.0, 0.0, 0.0], roll_rad=0.3)
+    x0, y0, w, h = 50, 8, 40, 50
+    crop = PinholeCamera(w, h, full.fx, full.fy, full.cx - x0, full.cy - y0)
+    # Gaussians centred inside the crop (those far outside it are clamped differently, as in gsplat)
+    uv, z = full.project_world(cloud.means.astype(np.float64), T)
+    inside = (uv[:, 0] > x0) & (uv[:, 0] < x0 + w - 1) & (uv[:, 1] > y0) & (uv[:, 1] < y0 + h - 1) & (z > 0.05)
+    cloud = cloud.subset(inside)
+    assert len(cloud) > 30
+    a = rasterize(cloud, full, T, backend=backend)
+    b = rasterize(cloud, crop, T, backend=backend)
+    np.testing.assert_allclose(b.rgb, a.rgb[y0:y0 + h, x0:x0 + w], atol=1e-5)
+    np.testing.assert_array_equal(b.flower_id, a.flower_id[y0:y0 + h, x0:x0 + w])
+    np.testing.assert_allclose(b.depth, a.depth[y0:y0 + h, x0:x0 + w], atol=1e-6)

@@ -51,9 +51,13 @@ def write_rgb_jpg(path: Path, rgb_u8: np.ndarray, quality: int = 95) -> None:
             raise OSError(f"{path}: could not write JPEG")
 
 
-def write_png(path: Path, img: np.ndarray, compression: int = 1) -> None:
+def write_png(path: Path, img: np.ndarray, compression: int = 1, rle: bool = False) -> None:
+    """Lossless PNG, atomically. ``rle``: zlib's run-length strategy, fast for masks and id maps."""
+    params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
+    if rle:
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
+        if not cv2.imwrite(str(tmp), img, params):
             raise OSError(f"{path}: could not write PNG")
 
 
@@ -145,10 +149,10 @@ def write_view_files(root: Path, im_id: int, rgb_u8: np.ndarray, depth_measured_
     write_rgb_jpg(sd / "rgb" / f"{im_id:06d}.jpg", rgb_u8)
     write_png(sd / "depth" / f"{im_id:06d}.png", depth_to_uint16(depth_measured_m, depth_scale_mm))
     ids_u16 = np.where(flower_id_map >= 0, flower_id_map + 1, 0).astype(np.uint16)
-    write_png(sd / "flower_id" / f"{im_id:06d}.png", ids_u16)
+    write_png(sd / "flower_id" / f"{im_id:06d}.png", ids_u16, rle=True)
     for gt_idx, g in enumerate(gts):
         m = (flower_id_map == g["flower_id"]).astype(np.uint8) * 255
-        write_png(sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", m, compression=3)
+        write_png(sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", m, rle=True)
 
 
 def camera_record(K: np.ndarray, world_from_camera: np.ndarray, depth_scale_mm: float) -> dict:

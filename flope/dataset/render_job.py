@@ -79,6 +79,8 @@ class ViewRenderer:
         self.scene, self.cfg, self.root = scene, cfg, root
         self.cam = cfg.camera()
         self.prepared = prepare_gaussians(scene.gaussians)
+        ids = scene.gaussians.flower_id
+        self.flowers_only = prepare_gaussians(scene.gaussians.subset(ids >= 0)) if ids is not None and (ids >= 0).any() else None
         self._flower_prepared: dict[int, object] = {}
         self.sensor = cfg.sensor.scaled_to(cfg.width)
 
@@ -97,12 +99,36 @@ class ViewRenderer:
         x, y, w, h = bbox_xywh
         if w <= 0 or h <= 0:
             return 0
-        m = 4
+        m = int(4 + 0.3 * max(w, h))  # the Gaussians at the petal tips reach past the disc
         x0, y0 = max(0, x - m), max(0, y - m)
         x1, y1 = min(self.cam.width, x + w + m), min(self.cam.height, y + h + m)
         crop = PinholeCamera(x1 - x0, y1 - y0, self.cam.fx, self.cam.fy, self.cam.cx - x0, self.cam.cy - y0)
         out = rasterize(self._flower_alone(fid), crop, world_from_camera)
         return int((out.flower_id == fid).sum())
+
+    def unoccluded_counts(self, listed: list[dict], world_from_camera: np.ndarray) -> dict[int, int]:
+        """Pixel count of each listed flower when nothing occludes it (BOP ``px_count_all``).
+
+        One render of all flowers' Gaussians without the rest of the plant gives it exactly for
+        a flower whose disc box no other listed flower's overlaps (another flower, in front or
+        behind, changes where the accumulated opacity crosses 0.5 at the edges); the others
+        (flowers in clusters) are rendered alone on a crop around their disc."""
+        from ..render import rasterize
+
+        if not listed or self.flowers_only is None:
+            return {}
+        only = rasterize(self.flowers_only, self.cam, world_from_camera).flower_id
+        fids, n = np.unique(only[only >= 0], return_counts=True)
+        by_id = dict(zip(fids.tolist(), n.tolist()))
+        counts = {}
+        for g in listed:
+            x, y, w, h = g["bbox_obj"]
+            shadowed = any(o is not g and o["bbox_obj"][2] > 0
+                           and o["bbox_obj"][0] < x + w and x < o["bbox_obj"][0] + o["bbox_obj"][2]
+                           and o["bbox_obj"][1] < y + h and y < o["bbox_obj"][1] + o["bbox_obj"][3] for o in listed)
+            fid = g["flower_id"]
+            counts[fid] = self.px_count_all(fid, g["bbox_obj"], world_from_camera) if shadowed else int(by_id.get(fid, 0))
+        return counts
 
     def render_view(self, im_id: int, world_from_camera: np.ndarray) -> dict:
         from ..render import rasterize
@@ -117,7 +143,7 @@ class ViewRenderer:
         # a first pass lists candidate flowers; their unoccluded pixel counts need their disc boxes
         pre = bop.view_ground_truth(self.scene.flowers, world_from_camera, K, self.cam.width, self.cam.height,
                                     out.flower_id, {})
-        counts = {g["flower_id"]: self.px_count_all(g["flower_id"], g["bbox_obj"], world_from_camera) for g in pre}
+        counts = self.unoccluded_counts(pre, world_from_camera)
         gts = bop.view_ground_truth(self.scene.flowers, world_from_camera, K, self.cam.width, self.cam.height,
                                     out.flower_id, counts)
         bop.write_view_files(self.root, im_id, rgb_u8, depth, out.flower_id, gts, self.cfg.sensor.depth_scale_mm)

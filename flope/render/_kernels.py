@@ -27,7 +27,7 @@ _LN255 = math.log(255.0)
 
 @njit(parallel=True, fastmath=False, cache=True)
 def project_kernel(means, cov3d, opacity, sh, degree, R, t, campos, fx, fy, cx, cy, width, height,
-                   near, far, lim_x, lim_y, eps2d, tile, params, zdepth, rect, ntiles):
+                   near, far, lim_xn, lim_xp, lim_yn, lim_yp, eps2d, tile, params, zdepth, rect, ntiles):
     """Stage 1 (+2): project every Gaussian, EWA 2D covariance, conic, SH colour, support,
     tile rectangle, and the exact number of tiles the support meets (``ntiles``, 0 = culled).
     Float64 arithmetic, float32 outputs. ``rect[i] = (tx0, ty0, tx1, ty1)`` inclusive tile
@@ -57,8 +57,8 @@ def project_kernel(means, cov3d, opacity, sh, degree, R, t, campos, fx, fy, cx, 
         if qmax <= 0.0:
             continue
         inv_z = 1.0 / pz
-        txz = min(lim_x, max(-lim_x, px * inv_z))
-        tyz = min(lim_y, max(-lim_y, py * inv_z))
+        txz = min(lim_xp, max(-lim_xn, px * inv_z))
+        tyz = min(lim_yp, max(-lim_yn, py * inv_z))
         j00 = fx * inv_z
         j02 = -fx * txz * inv_z
         j11 = fy * inv_z

@@ -38,7 +38,7 @@ from ..geometry.camera import PinholeCamera
 from ..geometry.rotations import invert_rigid
 from . import _kernels as K
 from .prepare import PreparedGaussians
-from .types import EPS_2D, FOV_CLAMP, RenderOutput
+from .types import EPS_2D, RenderOutput, jacobian_clamp_limits
 
 try:  # numba >= 0.57
     from numba import parallel_chunksize as _chunksize
@@ -59,13 +59,12 @@ def project(prep: PreparedGaussians, camera: PinholeCamera, world_from_camera: n
     rect = np.empty((n, 4), np.int32)
     ntiles = np.zeros(n, np.int64)
     if n:
-        lim_x = FOV_CLAMP * 0.5 * camera.width / camera.fx
-        lim_y = FOV_CLAMP * 0.5 * camera.height / camera.fy
+        lims = jacobian_clamp_limits(camera)
         K.project_kernel(prep.means, prep.cov3d, prep.opacity, prep.sh, int(sh_degree),
                          np.ascontiguousarray(cfw[:3, :3]), np.ascontiguousarray(cfw[:3, 3]),
                          np.ascontiguousarray(wfc[:3, 3]), float(camera.fx), float(camera.fy),
                          float(camera.cx), float(camera.cy), int(camera.width), int(camera.height),
-                         float(near), float(far), float(lim_x), float(lim_y), float(EPS_2D),
+                         float(near), float(far), *(float(v) for v in lims), float(EPS_2D),
                          int(tile_size), params, z, rect, ntiles)
     return params, z, rect, ntiles
 

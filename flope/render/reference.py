@@ -28,7 +28,7 @@ from ..geometry.rotations import invert_rigid
 from ..scene.gaussians import GaussianCloud
 from .prepare import PreparedGaussians, covariance_3d
 from .sh import sh_to_rgb
-from .types import ALPHA_MAX, ALPHA_MIN, EPS_2D, FOV_CLAMP, T_MIN, RenderOutput
+from .types import ALPHA_MAX, ALPHA_MIN, EPS_2D, T_MIN, RenderOutput, jacobian_clamp_limits
 
 
 def project_reference(cloud: GaussianCloud, camera: PinholeCamera, world_from_camera: np.ndarray,
@@ -45,10 +45,9 @@ def project_reference(cloud: GaussianCloud, camera: PinholeCamera, world_from_ca
     z = p[:, 2]
     keep = (z >= near) & (z <= far)
     zs = np.where(keep, z, 1.0)
-    lim_x = FOV_CLAMP * 0.5 * camera.width / camera.fx
-    lim_y = FOV_CLAMP * 0.5 * camera.height / camera.fy
-    tx = np.clip(p[:, 0] / zs, -lim_x, lim_x) * zs
-    ty = np.clip(p[:, 1] / zs, -lim_y, lim_y) * zs
+    xn, xp, yn, yp = jacobian_clamp_limits(camera)
+    tx = np.clip(p[:, 0] / zs, -xn, xp) * zs
+    ty = np.clip(p[:, 1] / zs, -yn, yp) * zs
     n = len(cloud)
     J = np.zeros((n, 2, 3))
     J[:, 0, 0] = camera.fx / zs

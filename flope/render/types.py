@@ -19,6 +19,18 @@ EPS_2D = 0.3
 FOV_CLAMP = 1.3
 
 
+def jacobian_clamp_limits(camera) -> tuple[float, float, float, float]:
+    """Limits of x/z and y/z used in the EWA Jacobian: ``(x_neg, x_pos, y_neg, y_pos)``.
+
+    gsplat's principal-point-aware form: the image's own extent on each side plus 0.3 ×
+    tan(half fov). For a centred principal point it equals INRIA's ``1.3 · tan(half fov)``;
+    for an off-centre crop camera it renders exactly the pixels of the full image."""
+    tx, ty = 0.5 * camera.width / camera.fx, 0.5 * camera.height / camera.fy
+    m = FOV_CLAMP - 1.0
+    return ((camera.cx + 0.5) / camera.fx + m * tx, (camera.width - 0.5 - camera.cx) / camera.fx + m * tx,
+            (camera.cy + 0.5) / camera.fy + m * ty, (camera.height - 0.5 - camera.cy) / camera.fy + m * ty)
+
+
 @dataclass
 class RenderOutput:
     """One rendered view (OpenCV pixel grid, row v = 0 at the top).
