@@ -8,7 +8,7 @@ carries its own ``flower_id``)::
     OUT/models_info.json     {"1": {"diameter": mm, ...}}
     OUT/synth/000000/rgb/{im:06d}.jpg                 RGB, JPEG quality 95
     OUT/synth/000000/depth/{im:06d}.png               uint16 z-depth; mm = value × depth_scale
-    OUT/synth/000000/mask_visib/{im:06d}_{gt:06d}.png visible mask of ground truth #gt (0/255)
+    OUT/synth/000000/mask_visib/{im:06d}_{gt:06d}.png visible mask of ground truth #gt (1-bit PNG)
     OUT/synth/000000/flower_id/{im:06d}.png           uint16 instance map: flower id + 1, 0 = none
     OUT/synth/000000/scene_camera.json   cam_K, depth_scale, cam_R_w2c, cam_t_w2c (mm)
     OUT/synth/000000/scene_gt.json       obj_id, flower_id, cam_R_m2c, cam_t_m2c (mm)
@@ -51,9 +51,12 @@ def write_rgb_jpg(path: Path, rgb_u8: np.ndarray, quality: int = 95) -> None:
             raise OSError(f"{path}: could not write JPEG")
 
 
-def write_png(path: Path, img: np.ndarray, compression: int = 1, rle: bool = False) -> None:
-    """Lossless PNG, atomically. ``rle``: zlib's run-length strategy, fast for masks and id maps."""
+def write_png(path: Path, img: np.ndarray, compression: int = 1, rle: bool = False, bilevel: bool = False) -> None:
+    """Lossless PNG, atomically. ``rle``: zlib's run-length strategy, fast for id maps;
+    ``bilevel``: a 1-bit PNG for a 0/255 mask (cv2 reads it back as 0/255, PIL as bool)."""
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
+    if bilevel:
+        params += [cv2.IMWRITE_PNG_BILEVEL, 1]
     if rle:
         params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
     with atomic_path(path) as tmp:
@@ -79,10 +82,9 @@ def read_png_u16(path: Path) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- ground truth
 def _bbox_xywh(mask: np.ndarray) -> list[int]:
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return [-1, -1, 0, 0]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    """Tight ``[x, y, w, h]`` of a boolean mask's True pixels; ``[-1, -1, 0, 0]`` when empty."""
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    return [-1, -1, 0, 0] if w == 0 else [int(x), int(y), int(w), int(h)]
 
 
 def flower_disc_bbox(K: np.ndarray, R_camera_flower: np.ndarray, t_camera_flower_m: np.ndarray,
@@ -128,13 +130,12 @@ def view_ground_truth(flowers, world_from_camera: np.ndarray, K: np.ndarray, wid
         if n_vis == 0 and not inside:
             continue
         n_all = int(max(px_count_all.get(f.id, 0), n_vis))
-        mask = flower_id_map == f.id
         out.append({
             "obj_id": OBJ_ID, "flower_id": int(f.id),
             "cam_R_m2c": [float(x) for x in R_cf.reshape(-1)],
             "cam_t_m2c": [float(x) * 1000.0 for x in t_cf],
             "bbox_obj": flower_disc_bbox(K, R_cf, t_cf, f.radius, width, height),
-            "bbox_visib": _bbox_xywh(mask) if n_vis else [-1, -1, 0, 0],
+            "bbox_visib": _bbox_xywh(flower_id_map == f.id) if n_vis else [-1, -1, 0, 0],
             "px_count_all": n_all, "px_count_visib": n_vis,
             "visib_fract": float(n_vis / n_all) if n_all else 0.0,
         })
@@ -152,7 +153,7 @@ def write_view_files(root: Path, im_id: int, rgb_u8: np.ndarray, depth_measured_
     write_png(sd / "flower_id" / f"{im_id:06d}.png", ids_u16, rle=True)
     for gt_idx, g in enumerate(gts):
         m = (flower_id_map == g["flower_id"]).astype(np.uint8) * 255
-        write_png(sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", m, rle=True)
+        write_png(sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", m, bilevel=True)
 
 
 def camera_record(K: np.ndarray, world_from_camera: np.ndarray, depth_scale_mm: float) -> dict:
