@@ -14,12 +14,23 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from .errors import FlopeError
+from typer.core import TyperGroup
+
+
+class _EvalGroup(TyperGroup):
+    """``flope eval SCENE ...`` runs Table I; ``flope eval detector DATASET ...`` the detector eval."""
+
+    def resolve_command(self, ctx, args):
+        if args and args[0] not in self.commands and not args[0].startswith("-"):
+            return "table1", self.commands["table1"], args
+        return super().resolve_command(ctx, args)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="FloPE: flower pose estimation for robotic pollination.")
 scene_app = typer.Typer(no_args_is_help=True, help="Plant scenes: make the procedural plant, inspect, import.")
 app.add_typer(scene_app, name="scene")
 train_app = typer.Typer(no_args_is_help=True, help="Train the student networks on a rendered dataset.")
-eval_app = typer.Typer(no_args_is_help=True, help="Evaluate on a held-out plant.")
+eval_app = typer.Typer(cls=_EvalGroup, no_args_is_help=True,
+                       help="Evaluate on a held-out plant: `flope eval SCENE` prints Table I; `flope eval detector DATASET`.")
 detect_app = typer.Typer(no_args_is_help=True, help="Teacher labelling and detection tools.")
 app.add_typer(train_app, name="train")
 app.add_typer(eval_app, name="eval")
@@ -31,6 +42,11 @@ def _mount() -> None:
 
     train_app.command("detector")(detect_cli.train_detector)
     eval_app.command("detector")(detect_cli.eval_detector)
+    from .estimator import cli as estimator_cli
+    from .pose import cli as pose_cli
+
+    eval_app.command("table1")(estimator_cli.eval_table1)
+    train_app.command("pose")(pose_cli.train_pose)
     detect_app.command("teacher-label")(detect_cli.teacher_label)
     from .annotate import cli as annotate_cli
 

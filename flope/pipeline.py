@@ -1,4 +1,13 @@
-"""The main job on the embedded default plant, stage by stage (what ``flope demo`` runs)."""
+"""The main job on the embedded default plant, stage by stage (what ``flope demo`` runs).
+
+1. plant model: the procedural bramble (training preset) and a held-out plant (test preset);
+2. synthetic data: a labelled BOP dataset of the training plant and its contact sheet;
+3. estimator P(I, D): Table I single-shot on views of the held-out plant (teacher path, and
+   the student path when a student detector is committed);
+4. refinement + Commander: a closed-loop pollination run on the simulated UR5 (Table II).
+
+Re-running resumes: plants of the same seed and finished datasets are reused.
+"""
 
 from __future__ import annotations
 
@@ -9,49 +18,83 @@ from rich.console import Console
 from rich.table import Table
 
 
-def run_demo(out: Path, views: int = 24, seed: int = 0, console: Console | None = None, progress_factory=None) -> dict:
-    """Make the default plant, render a labelled dataset, write its contact sheet; print a summary.
-
-    Re-running resumes: an existing plant of the same seed and a finished dataset are reused.
-    """
-    from .dataset import BopDataset, RenderConfig, make_contact_sheet, render_dataset
-    from .plant import make_default_plant
+def _plant(folder: Path, seed: int, held_out: bool, console: Console):
+    from .plant import make_default_plant, make_held_out_plant
     from .scene import load_scene, save_scene
+
+    if (folder / "scene.json").exists():
+        s = load_scene(folder)
+        if s.meta.get("seed") == seed and s.meta.get("params", {}).get("n_flowers") is not None:
+            return s
+    t0 = time.perf_counter()
+    s = make_held_out_plant(seed) if held_out else make_default_plant(seed)
+    save_scene(folder, s, overwrite=True)
+    console.print(f"    {'held-out' if held_out else 'training'} plant: {len(s.gaussians):,} Gaussians, "
+                  f"{len(s.flowers)} flowers ({time.perf_counter() - t0:.1f} s) -> {folder}")
+    return s
+
+
+def run_demo(out: Path, views: int = 24, seed: int = 0, console: Console | None = None, progress_factory=None,
+             eval_views: int = 12, pollinate: bool = True) -> dict:
+    """Run every stage on the embedded plant; print and return a summary."""
+    from .dataset import BopDataset, RenderConfig, make_contact_sheet, render_dataset
 
     console = console or Console()
     out = Path(out)
     results: dict = {}
-    # 1. plant model
-    scene_dir = out / "plant"
-    t0 = time.perf_counter()
-    if (scene_dir / "scene.json").exists() and load_scene(scene_dir).meta.get("seed") == seed:
-        scene = load_scene(scene_dir)
-        console.print(f"[1/2] plant: reusing {scene_dir}")
-    else:
-        scene = make_default_plant(seed)
-        save_scene(scene_dir, scene, overwrite=True)
-        console.print(f"[1/2] plant: {len(scene.gaussians):,} Gaussians, {len(scene.flowers)} flowers "
-                      f"({time.perf_counter() - t0:.1f} s) -> {scene_dir}")
-    # 2. synthetic data
-    data_dir = out / "dataset"
-    cfg = RenderConfig(views=views, seed=seed)
-    if progress_factory is not None:
+
+    def render(scene_dir, data_dir, cfg, label):
+        if progress_factory is None:
+            return render_dataset(scene_dir, data_dir, cfg)
         with progress_factory() as prog:
-            task = prog.add_task("[2/2] render views", total=views)
-            summary = render_dataset(scene_dir, data_dir, cfg, progress=lambda d, t: prog.update(task, completed=d))
-    else:
-        summary = render_dataset(scene_dir, data_dir, cfg)
-    ds = BopDataset(data_dir)
+            task = prog.add_task(label, total=cfg.views)
+            return render_dataset(scene_dir, data_dir, cfg, progress=lambda d, t: prog.update(task, completed=d))
+
+    console.print("[bold][1/4] plant model[/bold]")
+    scene = _plant(out / "plant", seed, False, console)
+    _plant(out / "plant_held_out", seed + 1, True, console)
+
+    console.print("[bold][2/4] synthetic data[/bold]")
+    cfg = RenderConfig(views=views, seed=seed)
+    summary = render(out / "plant", out / "dataset", cfg, "render training views")
+    ds = BopDataset(out / "dataset")
     sheet = make_contact_sheet(ds, out / "contact_sheet.png", radii={f.id: f.radius for f in scene.flowers})
     results["render"] = summary
+    results["contact_sheet"] = str(sheet)
+
+    console.print("[bold][3/4] estimator P(I, D) on the held-out plant (Table I, single shot)[/bold]")
+    from .detect.detector import DEFAULT_WEIGHTS
+    from .estimator import EvalConfig, evaluate_table1
+
+    paths = ("teacher", "student") if Path(DEFAULT_WEIGHTS).exists() else ("teacher",)
+    if "student" not in paths:
+        console.print(f"    no committed student detector at {DEFAULT_WEIGHTS}: teacher path only")
+    t1 = evaluate_table1(out / "plant_held_out", out / "table1", EvalConfig(views=eval_views, seed=seed + 1),
+                         threads=1, paths=paths, log=lambda s: console.print(s, markup=False, highlight=False))
+    results["table1"] = str(out / "table1" / "table1.json")
+
     t = Table(title="flope demo: embedded bramble plant")
     t.add_column("stage")
     t.add_column("result")
-    t.add_row("plant", f"{len(scene.gaussians):,} Gaussians, {len(scene.flowers)} flowers")
+    t.add_row("plant", f"{len(scene.gaussians):,} Gaussians, {len(scene.flowers)} flowers (+ held-out plant)")
     t.add_row("dataset", f"{len(ds)} views at {cfg.width}x{cfg.height}, {summary['flowers_labelled']} flower labels")
-    t.add_row("render", f"{summary['mean_render_s'] * 1000:.0f} ms/view (rasterize), "
-                        f"{summary['views_per_second'] or 0:.2f} views/s written")
+    t.add_row("render", f"{summary['mean_render_s'] * 1000:.0f} ms/view (rasterize)")
     t.add_row("contact sheet", str(sheet))
+    for name, p in t1["paths"].items():
+        t.add_row(f"Table I ({name})", f"translation {p['trans_err_cm']['mean']:.2f} cm, rotation "
+                                       f"{p['rot_err_deg']['mean']:.1f}°, success {p['pose_success_pct']:.1f}%, "
+                                       f"{p['fps']:.1f} FPS")
+    if pollinate:
+        console.print("[bold][4/4] refinement + Commander: pollination on the simulated UR5 (Table II)[/bold]")
+        from .commander import pollinate_runs
+        from .commander.table import format_table2
+
+        doc = pollinate_runs(out / "plant", robot="ur5", runs=1, searches=("nbv",), seed=seed, out=out / "pollinate",
+                             progress=lambda s: console.print("    " + s, markup=False, highlight=False))
+        console.print(format_table2(doc), markup=False, highlight=False)
+        results["pollinate"] = str(out / "pollinate")
+        for label, r in doc["results"].items():
+            a = r["agg"]
+            t.add_row(f"pollination ({label})", f"attempt {a['attempt_rate']['mean']:.1f}%, success {a['success_rate']['mean']:.1f}%")
     console.print(t)
-    results["contact_sheet"] = str(sheet)
     return results
