@@ -51,6 +51,10 @@ def _mount() -> None:
     from .annotate import cli as annotate_cli
 
     app.command("annotate")(annotate_cli.annotate)
+    from .commander import cli as commander_cli
+
+    app.command("pollinate")(commander_cli.pollinate)
+    app.command("pollinate-view")(commander_cli.pollinate_view)
 
 
 _mount()

@@ -1,0 +1,17 @@
+"""The Commander: SEARCH ↔ POLLINATE (approach, visual servoing, rub) in simulation, Table II.
+
+    from flope.commander import Commander, CommanderConfig, pollinate_runs
+"""
+
+from .run import Commander, CommanderConfig, FaultConfig, SuccessCriteria, reachable_flowers
+from .states import ArmStateMachine, IllegalTransition, State
+
+__all__ = ["Commander", "CommanderConfig", "FaultConfig", "SuccessCriteria", "reachable_flowers",
+           "ArmStateMachine", "IllegalTransition", "State", "pollinate_runs"]
+
+
+def __getattr__(name):
+    if name == "pollinate_runs":
+        from .pollinate import pollinate_runs
+        return pollinate_runs
+    raise AttributeError(name)

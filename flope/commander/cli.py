@@ -1,0 +1,74 @@
+"""Typer commands of the Commander (the lead mounts them on the ``flope`` app):
+
+    flope pollinate SCENE --robot ur5|stickbug --runs 5
+    flope pollinate-view OUT/log_ur5_nbv_0
+
+Mount: ``app.command("pollinate")(pollinate)`` and ``app.command("pollinate-view")(pollinate_view)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from ..errors import FlopeError
+
+console = Console(stderr=True)
+
+
+def pollinate(scene: Annotated[Path, typer.Argument(help="Scene folder (gaussians.ply + flowers.json).")],
+              robot: Annotated[str, typer.Option(help="ur5 | stickbug")] = "ur5",
+              runs: Annotated[int, typer.Option(help="Runs per search strategy (the paper: 5).")] = 5,
+              search: Annotated[str, typer.Option(help="nbv | random | both")] = "both",
+              seed: Annotated[int, typer.Option(help="Seed of run 1 (run k uses seed + k - 1).")] = 0,
+              out: Annotated[Path, typer.Option(help="Folder for the JSON and the run logs.")] = Path("out/pollinate"),
+              width: Annotated[int, typer.Option(help="Eye-in-hand image width (D405 optics scaled).")] = 320,
+              height: Annotated[int, typer.Option(help="Eye-in-hand image height.")] = 180,
+              max_frames: Annotated[int, typer.Option(help="Frame (render) budget per run.")] = 250,
+              time_budget: Annotated[float, typer.Option(help="Simulated robot time per run (s).")] = 600.0,
+              faults: Annotated[bool, typer.Option(help="Frame drops, depth dropouts, (StickBug) an arm failure.")] = True,
+              displacement: Annotated[bool, typer.Option(help="Arm links that touch a flower push it.")] = True,
+              sway: Annotated[float, typer.Option(help="Flower sway amplitude (m).")] = 0.0015) -> None:
+    """Closed-loop pollination in simulation; prints Table II beside the paper's numbers."""
+    from .pollinate import pollinate_runs
+    from .table import format_table
+
+    if robot not in ("ur5", "stickbug"):
+        console.print(f"[red]error:[/red] --robot must be ur5 or stickbug, got {robot!r}")
+        raise typer.Exit(2)
+    if search not in ("nbv", "random", "both"):
+        console.print(f"[red]error:[/red] --search must be nbv, random or both, got {search!r}")
+        raise typer.Exit(2)
+    searches = ("nbv", "random") if search == "both" else (search,)
+    try:
+        doc = pollinate_runs(scene, robot, runs, searches, seed, out, width, height, max_frames, time_budget,
+                             faults, displacement, sway, progress=lambda m: console.print(m))
+    except FlopeError as e:
+        console.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(2)
+    Console().print(format_table(doc["results"]))
+    c = doc["criteria"]
+    console.print(f"success = tip within {c['pos_tol_m'] * 1000:.1f} mm of the TRUE flower centre and within "
+                  f"{c['angle_tol_deg']:.0f}° of its TRUE facing; measurements from {doc['measurement_source']}")
+    for label, r in doc["results"].items():
+        failed = sorted({a for run in r["runs"] for a in run["metrics"]["arms_failed"]})
+        nf = sum(run["metrics"]["faults"] for run in r["runs"])
+        console.print(f"{label}: {nf} injected faults (missed frames, depth dropouts) over {r['agg']['runs']} runs"
+                      + (f"; arm(s) {failed} failed mid-run and the run went on with the others" if failed else ""))
+    console.print(f"wrote {out / f'table2_{robot}.json'}; run log: flope pollinate-view {out}/log_{robot}_{searches[0]}_0")
+
+
+def pollinate_view(log: Annotated[Path, typer.Argument(help="A run-log folder written by `flope pollinate`.")],
+                   port: Annotated[int, typer.Option(help="Port of the viser page.")] = 8080) -> None:
+    """Open a run log in the 3D viewer (viser, http://localhost:PORT)."""
+    from .runlog import view_run_log
+
+    try:
+        console.print(f"serving {log} at http://localhost:{port} (Ctrl-C to stop)")
+        view_run_log(log, port=port)
+    except FlopeError as e:
+        console.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(2)

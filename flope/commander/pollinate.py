@@ -1,0 +1,86 @@
+"""``flope pollinate``: repeated closed-loop runs on one plant → Table II + JSON + run log."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable
+
+from ..io_utils import write_json_atomic
+from ..refine.map import FlowerMap, MapConfig
+from ..refine.simulated import OracleNoiseConfig, OracleNoisyEstimator
+from ..robots import SimWorld, WorldConfig, make_robot
+from ..scene import load_scene
+from ..scene.scene import Scene
+from .run import Commander, CommanderConfig, FaultConfig, reachable_flowers
+from .runlog import RunLog
+from .table import aggregate, run_metrics
+
+
+def default_faults(robot: str) -> FaultConfig:
+    """Frame drops and depth dropouts always; on StickBug one arm fails mid-run."""
+    return FaultConfig(fail_arm="arm3" if robot == "stickbug" else None, fail_at_s=60.0)
+
+
+def run_once(scene: Scene, robot: str, search: str, seed: int, world_cfg: WorldConfig | None = None,
+             cfg: CommanderConfig | None = None, log_dir: Path | None = None, scene_path: str | None = None,
+             map_path: Path | None = None, progress: Callable[[str], None] | None = None,
+             estimator: Callable | None = None) -> dict:
+    """One closed-loop run. ``estimator``: the real ``P(I, D)`` —
+    ``estimator(rgb, depth, K, world_from_camera) -> [Measurement]`` — or None for the
+    simulation source :class:`OracleNoisyEstimator`."""
+    world = SimWorld(scene, world_cfg or WorldConfig(), seed=seed)
+    arms = make_robot(robot)
+    cfg = replace(cfg or CommanderConfig(), search=search)
+    reach = reachable_flowers(world, arms, cfg)
+    log = RunLog(log_dir) if log_dir is not None else None
+    fmap = FlowerMap(MapConfig(), autosave_path=map_path)
+    source = estimator if estimator is not None else OracleNoisyEstimator(OracleNoiseConfig(), seed=seed)
+    com = Commander(world, arms, cfg, source=source, fmap=fmap,
+                    seed=seed, log=log)
+    summary = com.run(progress=progress)
+    metrics = run_metrics(summary, reach)
+    if log is not None:
+        log.finish({"scene": scene_path, "robot": robot, "search": search, "seed": seed,
+                    "arms": [a.describe() for a in arms], "config": cfg.to_json()},
+                   {"metrics": metrics, "attempts": summary["attempts"], "events": summary["events"]})
+    return {"seed": seed, "robot": robot, "search": search, "reachable": {int(k): v for k, v in reach.items()},
+            "metrics": metrics, "summary": summary}
+
+
+def pollinate_runs(scene_path: Path, robot: str = "ur5", runs: int = 5, searches=("nbv", "random"), seed: int = 0,
+                   out: Path | None = None, width: int = 320, height: int = 180, max_frames: int = 250,
+                   time_budget_s: float = 600.0, faults: bool = True, displacement: bool = True,
+                   sway_m: float = 0.0015, progress: Callable[[str], None] | None = None,
+                   estimator: Callable | None = None) -> dict:
+    """``runs`` runs per search strategy; returns {"config", "results": {label: {...}}}."""
+    scene = load_scene(scene_path)
+    wc = WorldConfig(width=width, height=height, sway_amp_m=sway_m, displacement=displacement)
+    fc = default_faults(robot) if faults else FaultConfig(p_frame_drop=0.0, p_depth_dropout=0.0)
+    cfg = CommanderConfig(max_frames=max_frames, time_budget_s=time_budget_s, faults=fc)
+    results = {}
+    t0 = time.perf_counter()
+    for search in searches:
+        per = []
+        for r in range(runs):
+            log_dir = (out / f"log_{robot}_{search}_{r}") if (out is not None and r == 0) else None
+            res = run_once(scene, robot, search, seed + r, wc, cfg, log_dir=log_dir, scene_path=str(scene_path),
+                           estimator=estimator)
+            per.append(res)
+            if progress is not None:
+                m = res["metrics"]
+                progress(f"{robot}/{search} run {r + 1}/{runs}: attempt {m['attempt_rate']:.1f}% success "
+                         f"{m['success_rate']:.1f}% ({m['successes']}/{m['attempts']}, reachable {m['reachable']}), "
+                         f"{m['frames']} frames, {m['wall_s']:.0f} s wall"
+                         + (f", arms failed: {m['arms_failed']}" if m["arms_failed"] else ""))
+        results[f"{robot} / {search}"] = {"robot": robot, "search": search, "agg": aggregate([p["metrics"] for p in per]),
+                                          "runs": per}
+    doc = {"format": "flope.pollinate/1", "scene": str(scene_path), "robot": robot, "runs": runs,
+           "measurement_source": ("OracleNoisyEstimator (SIMULATION: renderer truth + modelled noise), not P(I,D)"
+                                  if estimator is None else f"estimator {getattr(estimator, '__name__', type(estimator).__name__)}"),
+           "criteria": dict(cfg.criteria.__dict__), "commander": cfg.to_json(), "world": wc.to_json(),
+           "wall_s": time.perf_counter() - t0, "results": results}
+    if out is not None:
+        write_json_atomic(out / f"table2_{robot}.json", doc)
+    return doc

@@ -1,0 +1,457 @@
+"""The Commander: closed-loop pollination in simulation (one or several arms, one map).
+
+Conventions (docs/conventions.md): metres, seconds (simulated robot time), world z up.
+
+Loop (discrete events): the arm with the earliest clock acts next; every action (move,
+capture + estimate, rub) advances that arm's clock by the arm's time model, so several arms
+work in parallel on one map. Per arm (see :mod:`.states`):
+
+- SEARCH: if a *ready* (confirmed, certain) unpollinated flower is reachable and claimed by
+  no other arm, claim it → APPROACH; else move to the next search view, capture, estimate,
+  update the map.
+- APPROACH (rough localisation): tip to ``standoff_m`` short of the map's estimate, along
+  −facing (tilted up to ``approach_tilts_deg`` when the arm needs it).
+- SERVO: each step captures a frame, takes the live measurement nearest the target (the
+  global estimate is not used for position), moves the tip a fraction ``servo_gain`` of the
+  remaining standoff closer, and below ``contact_m`` goes to contact.
+- RUB: a small rub at the contact; the attempt is scored against the TRUE flower at that
+  instant (:class:`SuccessCriteria`); the flower is marked pollinated in the map → RETREAT.
+
+Faults (``FaultConfig``): dropped frames (no measurements), depth dropouts (whole depth
+image invalid), and an arm that fails mid-run (its claim is released; the others go on).
+The measurement source is a parameter: :class:`~flope.refine.simulated.OracleNoisyEstimator`
+(simulation) or any ``estimator(rgb, depth, K, world_from_camera)`` (the real P(I, D)).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..refine.filters import sphere_exp, tangent_basis
+from ..refine.map import FlowerMap, MapConfig
+from ..refine.simulated import OracleNoisyEstimator, OracleNoiseConfig
+from ..robots.arm import Arm
+from ..robots.world import SimWorld
+from .search import CoverageGrid, make_search
+from .states import ArmStateMachine, State
+
+
+@dataclass
+class SuccessCriteria:
+    """An attempt succeeds when the tip at contact is within ``pos_tol_m`` of the TRUE flower
+    centre and the approach (tip axis) is within ``angle_tol_deg`` of the TRUE −facing."""
+
+    pos_tol_m: float = 0.004
+    angle_tol_deg: float = 30.0
+
+
+@dataclass
+class FaultConfig:
+    p_frame_drop: float = 0.03
+    p_depth_dropout: float = 0.03
+    fail_arm: str | None = None
+    fail_at_s: float = 60.0
+
+
+@dataclass
+class CommanderConfig:
+    search: str = "nbv"
+    standoff_m: float = 0.06
+    servo_gain: float = 0.6
+    contact_m: float = 0.008
+    servo_max_steps: int = 8
+    servo_max_lost: int = 2
+    servo_gate_m: float = 0.02
+    press_m: float = 0.001
+    approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
+    max_attempts_per_track: int = 1
+    time_budget_s: float = 600.0
+    max_frames: int = 400
+    patience_views: int = 10
+    min_initial_views: int = 6
+    criteria: SuccessCriteria = field(default_factory=SuccessCriteria)
+    faults: FaultConfig = field(default_factory=FaultConfig)
+
+    def to_json(self) -> dict:
+        d = {k: v for k, v in self.__dict__.items() if k not in ("criteria", "faults")}
+        d["approach_tilts_deg"] = list(self.approach_tilts_deg)
+        d["criteria"] = dict(self.criteria.__dict__)
+        d["faults"] = dict(self.faults.__dict__)
+        return d
+
+
+@dataclass
+class _ArmCtx:
+    arm: Arm
+    sm: ArmStateMachine
+    clock: float = 0.0
+    target: int | None = None
+    approach_dir: np.ndarray | None = None
+    standoff: float = 0.0
+    live: np.ndarray | None = None
+    lost: int = 0
+    steps: int = 0
+    views: int = 0
+    unreachable: set = field(default_factory=set)
+    pending_q: np.ndarray | None = None
+    no_view: int = 0
+
+
+def approach_directions(facing: np.ndarray, tilts_deg) -> list[np.ndarray]:
+    """Tip directions to try: −facing first, then tilted by each angle at 6 azimuths."""
+    d0 = -np.asarray(facing, float)
+    out = [d0]
+    E = tangent_basis(d0)
+    for t in tilts_deg:
+        if t <= 0:
+            continue
+        for k in range(6):
+            a = 2 * np.pi * k / 6
+            out.append(sphere_exp(d0, np.radians(t) * (np.cos(a) * E[:, 0] + np.sin(a) * E[:, 1])))
+    return out
+
+
+def plan_pollination(arm: Arm, position: np.ndarray, facing: np.ndarray, standoff_m: float, tilts_deg):
+    """(approach direction, q at the standoff) for the first feasible direction, or None.
+    The contact pose must be reachable too."""
+    for d in approach_directions(facing, tilts_deg):
+        q_c = arm.solve_tip(position, d, max_candidates=1)
+        if q_c is None:
+            continue
+        q_s = arm.solve_tip(position - standoff_m * d, d, q0=q_c, max_candidates=1, keep_twist=True)
+        if q_s is not None:
+            return d, q_s
+    return None
+
+
+class Commander:
+    def __init__(self, world: SimWorld, arms: list[Arm], config: CommanderConfig | None = None,
+                 source: Callable | None = None, fmap: FlowerMap | None = None, seed: int = 0,
+                 log: "RunLog | None" = None):
+        self.world = world
+        self.cfg = config or CommanderConfig()
+        self.rng = np.random.default_rng(seed)
+        self.source = source if source is not None else OracleNoisyEstimator(OracleNoiseConfig(), seed=seed)
+        self.map = fmap or FlowerMap(MapConfig())
+        self.ctx = [_ArmCtx(a, ArmStateMachine(a.name)) for a in arms]
+        lo, hi = world.scene.bounds(plant_only=True)
+        lo = np.maximum(lo, [-0.45, -0.45, 0.25])  # the foliage above the pot
+        self.search = make_search(self.cfg.search, lo, hi)
+        self.coverage = CoverageGrid(lo, hi)
+        self.claims: dict[int, str] = {}
+        self.attempts: list[dict] = []
+        self.events: list[dict] = []
+        self.n_frames = 0
+        self.views_since_progress = 0
+        self.log = log
+        self.debug = False
+        self.lost_count: dict[int, int] = {}
+        self._n_confirmed_last = (0, 0, 0)
+
+    # ----------------------------------------------------------------- measuring
+    def _measure(self, c: _ArmCtx):
+        f = self.cfg.faults
+        t = c.clock
+        T = c.arm.fk_camera()
+        drop_depth = self.rng.random() < f.p_depth_dropout
+        frame = self.world.capture(T, t, arm=c.arm.name, drop_depth=drop_depth)
+        self.n_frames += 1
+        c.clock += c.arm.timing.frame_s
+        if drop_depth:
+            self.events.append({"t": t, "arm": c.arm.name, "fault": "depth dropout"})
+        if self.rng.random() < f.p_frame_drop:
+            self.events.append({"t": t, "arm": c.arm.name, "fault": "missed frame"})
+            return frame, []
+        if isinstance(self.source, OracleNoisyEstimator):
+            ms = self.source.measure(frame.flower_id, frame.depth, frame.camera, frame.world_from_camera,
+                                     self.world.truth(t))
+        else:
+            ms = list(self.source(frame.rgb, frame.depth, frame.K, frame.world_from_camera))
+        pairs = self.map.update(ms, t, frame.camera, frame.world_from_camera, frame.depth)
+        self.coverage.observe(frame.camera, frame.world_from_camera, frame.depth)
+        if self.log is not None:
+            self.log.frame(frame, ms, self.map, c.arm)
+        return frame, self._pairs(ms, pairs)
+
+    @staticmethod
+    def _pairs(ms, pairs):
+        d = {i: tid for i, tid in pairs}
+        return [(m, d.get(i)) for i, m in enumerate(ms)]
+
+    # ----------------------------------------------------------------- motion
+    def _move(self, c: _ArmCtx, q_to: np.ndarray, target: int | None = None) -> None:
+        """Move to ``q_to`` (joint-space line), letting the arm push the flowers it touches.
+        ``target``: a track being approached; the tip rod and camera may touch the real
+        flower at the tip's goal (that is the point), the other links may not."""
+        q0 = c.arm.q.copy()
+        dur = c.arm.timing.move_s(q0, q_to)
+        polys = []
+        for s in np.linspace(0.0, 1.0, 5)[1:]:
+            q = q0 + s * (q_to - q0)
+            pts = c.arm.link_points(q)
+            cam = c.arm.camera_point(q)
+            polys.append(np.vstack([pts, cam[None]]))
+        n_seg = len(polys[0]) - 1
+        radii = [c.arm.link_radius_m * 0.5] * (n_seg - 2) + [c.arm.tool_radius_m, 0.012]
+        t_end = c.clock + dur
+        meant = None
+        if target is not None:
+            # the real flower the arm is driving at: the one at the live estimate of the target
+            aim = c.live if c.live is not None else self.map.tracks[target].position_world
+            meant = self.world.flower_at(aim, t_end)
+        excl = {meant} if meant is not None else set()
+        touched = self.world.sweep_contacts(polys, t_end, exclude=excl, radii=radii)
+        if meant is not None:
+            touched += self.world.sweep_contacts([p[:-2] for p in polys], t_end,
+                                                 exclude=set(self.world.flowers) - {meant}, radii=radii[:-2])
+        for fid in touched:
+            self.events.append({"t": c.clock, "arm": c.arm.name, "event": "flower displaced", "flower": int(fid),
+                                "state": c.sm.state.value})
+        c.arm.q = np.asarray(q_to, float).copy()
+        c.clock += dur
+
+    # ----------------------------------------------------------------- targets
+    def _assign(self, c: _ArmCtx):
+        cands = []
+        for tr in self.map.ready_unpollinated():
+            if tr.id in self.claims or tr.id in c.unreachable or tr.attempts >= self.cfg.max_attempts_per_track:
+                continue
+            cands.append((np.linalg.norm(tr.position_world - c.arm.fk_tip()[:3, 3]), tr))
+        for _, tr in sorted(cands, key=lambda x: x[0]):
+            plan = plan_pollination(c.arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
+                                    self.cfg.approach_tilts_deg)
+            if plan is None:
+                c.unreachable.add(tr.id)
+                continue
+            return tr, plan
+        return None
+
+    def _pending(self) -> bool:
+        """Confirmed-or-tentative, unpollinated tracks some alive arm may still take."""
+        alive = [c for c in self.ctx if not c.sm.finished]
+        for tr in self.map.active():
+            if tr.pollinated or tr.attempts >= self.cfg.max_attempts_per_track:
+                continue
+            if any(tr.id not in c.unreachable for c in alive):
+                return True
+        return False
+
+    # ----------------------------------------------------------------- steps
+    def _step_search(self, c: _ArmCtx) -> None:
+        if c.views >= self.cfg.min_initial_views or len(self.ctx) > 1:
+            got = self._assign(c)
+            if got is not None:
+                tr, (d, q_s) = got
+                self.claims[tr.id] = c.arm.name
+                c.target, c.approach_dir, c.standoff = tr.id, d, self.cfg.standoff_m
+                c.sm.on("target", c.clock)
+                c.pending_q = q_s
+                return
+        progress_key = (len(self.map.confirmed()), len(self.map.ready_unpollinated()),
+                        sum(t.pollinated for t in self.map.tracks.values()))
+        if progress_key != self._n_confirmed_last:
+            self.views_since_progress = 0
+            self._n_confirmed_last = progress_key
+        p = self.cfg.patience_views
+        if self.views_since_progress >= p and not self._ready_left() and \
+                (not self._pending_unready() or self.views_since_progress >= 4 * p):
+            c.sm.on("finished", c.clock)
+            return
+        prop = self.search.propose(c.arm, self.map, self.coverage, self.world.camera, self.rng)
+        if prop is None:
+            # no reachable view this time: try again later; an arm that keeps failing stops
+            c.no_view += 1
+            c.clock += 0.5
+            if c.no_view >= 8:
+                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "no reachable search view"})
+                c.sm.on("finished", c.clock)
+            return
+        c.no_view = 0
+        q, _ = prop
+        self._move(c, q)
+        self._measure(c)
+        c.views += 1
+        self.views_since_progress += 1
+        c.sm.on("view", c.clock)
+
+    def _pending_unready(self) -> bool:
+        alive = [x for x in self.ctx if not x.sm.finished]
+        for tr in self.map.confirmed():
+            if tr.pollinated or tr.attempts >= self.cfg.max_attempts_per_track or tr.ready(self.map.config):
+                continue
+            if any(tr.id not in x.unreachable for x in alive):
+                return True
+        return False
+
+    def _ready_left(self) -> bool:
+        for tr in self.map.ready_unpollinated():
+            if tr.id in self.claims or tr.attempts >= self.cfg.max_attempts_per_track:
+                continue
+            if any(tr.id not in x.unreachable for x in self.ctx if not x.sm.finished):
+                return True
+        return False
+
+    def _release(self, c: _ArmCtx) -> None:
+        if c.target is not None:
+            self.claims.pop(c.target, None)
+        c.target, c.live, c.lost, c.steps = None, None, 0, 0
+
+    def _step_approach(self, c: _ArmCtx) -> None:
+        self._move(c, c.pending_q, target=c.target)
+        tr = self.map.tracks[c.target]
+        c.live = tr.position_world
+        c.steps = c.lost = 0
+        c.sm.on("reached", c.clock)
+
+    def _step_servo(self, c: _ArmCtx) -> None:
+        frame, pairs = self._measure(c)
+        tr = self.map.tracks.get(c.target)
+        # the live measurement of the target: nearest to the last live estimate; one without
+        # depth is placed on its pixel's ray at the live estimate's depth (image-based step)
+        T = frame.world_from_camera
+        cam_from_world = np.linalg.inv(T)
+        z_live = float((cam_from_world[:3, :3] @ c.live + cam_from_world[:3, 3])[2])
+        Kinv = np.linalg.inv(frame.K)
+        best, best_d = None, self.cfg.servo_gate_m
+        for m, tid in pairs:
+            if bool(m.depth_valid):
+                p = np.asarray(m.position_world, float)
+            else:
+                uv = np.asarray(m.center_px, float)
+                p = T[:3, :3] @ (z_live * (Kinv @ np.array([uv[0], uv[1], 1.0]))) + T[:3, 3]
+            dd = float(np.linalg.norm(p - c.live))
+            if dd < best_d:
+                best, best_d = p, dd
+        c.steps += 1
+        if self.debug:
+            near = [float(np.linalg.norm(np.asarray(m.position_world) - c.live)) for m, _ in pairs]
+            self.events.append({"t": c.clock, "arm": c.arm.name, "debug": "servo", "n": len(pairs),
+                                "nearest_mm": (min(near) * 1000) if near else None, "standoff": c.standoff,
+                                "dropped_depth": frame.dropped_depth})
+        if best is None:
+            c.lost += 1
+            if c.lost > self.cfg.servo_max_lost or c.steps > self.cfg.servo_max_steps:
+                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "target lost", "track": c.target})
+                self.lost_count[c.target] = self.lost_count.get(c.target, 0) + 1
+                if self.lost_count[c.target] >= 2:   # give it up (for every arm)
+                    for x in self.ctx:
+                        x.unreachable.add(c.target)
+                c.sm.on("lost", c.clock)
+            return
+        c.live = best
+        c.lost = 0
+        d = -tr.facing_world if tr is not None else c.approach_dir
+        # keep the approach direction chosen for reachability, corrected by the refined facing
+        d = c.approach_dir if np.dot(d, c.approach_dir) < np.cos(np.radians(30)) else \
+            (c.approach_dir + d) / np.linalg.norm(c.approach_dir + d)
+        c.approach_dir = d / np.linalg.norm(d)
+        c.standoff *= (1.0 - self.cfg.servo_gain)
+        contact = c.standoff < self.cfg.contact_m or c.steps >= self.cfg.servo_max_steps
+        goal = c.live + (self.cfg.press_m if contact else -c.standoff) * c.approach_dir
+        q = c.arm.solve_tip(goal, c.approach_dir, q0=c.arm.q, max_candidates=1, keep_twist=True)
+        if q is None:
+            self.events.append({"t": c.clock, "arm": c.arm.name, "event": "servo goal unreachable", "track": c.target})
+            c.sm.on("unreachable", c.clock)
+            return
+        self._move(c, q, target=c.target)
+        c.sm.on("contact" if contact else "step", c.clock)
+
+    def _step_rub(self, c: _ArmCtx) -> None:
+        t = c.clock
+        tip = c.arm.fk_tip()
+        crit = self.cfg.criteria
+        truth = self.world.truth(t)
+        ids = list(truth)
+        P = np.stack([truth[i][0] for i in ids])
+        dists = np.linalg.norm(P - tip[:3, 3], axis=1)
+        k = int(np.argmin(dists))
+        fid = ids[k] if dists[k] < 0.02 else -1
+        if fid >= 0:
+            ang = float(np.degrees(np.arccos(np.clip(np.dot(tip[:3, 2], -truth[fid][1][:, 2]), -1, 1))))
+        else:
+            ang = float("nan")
+        ok = fid >= 0 and dists[k] <= crit.pos_tol_m and ang <= crit.angle_tol_deg
+        tr = self.map.tracks[c.target]
+        mt = tr.majority_truth()
+        err_mt = float(np.linalg.norm(truth[mt][0] - tip[:3, 3]) * 1000) if mt in truth else float("nan")
+        tr.attempts += 1
+        self.attempts.append({"t": t, "arm": c.arm.name, "track": int(c.target), "flower": int(fid),
+                              "majority_truth": tr.majority_truth(), "success": bool(ok),
+                              "tip_error_mm": float(dists[k] * 1000), "angle_error_deg": ang,
+                              "servo_steps": c.steps, "tip_to_majority_mm": err_mt,
+                              "track_err_mm": float(np.linalg.norm(truth[mt][0] - tr.position_world) * 1000) if mt in truth else float("nan")})
+        self.map.mark_pollinated(c.target)
+        c.clock += c.arm.timing.rub_s
+        c.sm.on("rubbed", c.clock)
+
+    def _step_retreat(self, c: _ArmCtx) -> None:
+        tip = c.arm.fk_tip()
+        back = tip[:3, 3] - self.cfg.standoff_m * tip[:3, 2]
+        q = c.arm.solve_tip(back, tip[:3, 2], q0=c.arm.q, max_candidates=1, keep_twist=True)
+        if q is not None:
+            self._move(c, q, target=c.target)
+        self._release(c)
+        c.sm.on("retreated", c.clock)
+
+    # ----------------------------------------------------------------- run
+    def run(self, progress: Callable[[str], None] | None = None) -> dict:
+        t_wall = time.perf_counter()
+        f = self.cfg.faults
+        while True:
+            alive = [c for c in self.ctx if not c.sm.finished]
+            if not alive:
+                break
+            c = min(alive, key=lambda x: x.clock)
+            if f.fail_arm is not None and c.arm.name == f.fail_arm and c.clock >= f.fail_at_s and not c.arm.failed:
+                c.arm.failed, c.arm.fail_reason = True, f"injected fault at t={c.clock:.1f} s"
+                self.events.append({"t": c.clock, "arm": c.arm.name, "fault": "arm failed", "state": c.sm.state.value})
+                self._release(c)
+                c.sm.on("fault", c.clock)
+                continue
+            if c.clock >= self.cfg.time_budget_s or self.n_frames >= self.cfg.max_frames:
+                self._release(c)
+                c.sm.on("timeout", c.clock)
+                continue
+            s = c.sm.state
+            if s == State.SEARCH:
+                self._step_search(c)
+            elif s == State.APPROACH:
+                self._step_approach(c)
+            elif s == State.SERVO:
+                self._step_servo(c)
+            elif s == State.RUB:
+                self._step_rub(c)
+            elif s == State.RETREAT:
+                self._step_retreat(c)
+            if progress is not None and s != c.sm.state:
+                progress(f"t={c.clock:6.1f}s {c.arm.name}: {s.value} -> {c.sm.state.value}")
+        return self.summary(time.perf_counter() - t_wall)
+
+    def summary(self, wall_s: float) -> dict:
+        return {"attempts": self.attempts, "events": self.events, "frames": self.n_frames,
+                "renders": self.world.n_renders, "render_s": self.world.render_s, "wall_s": wall_s,
+                "makespan_s": max(c.clock for c in self.ctx),
+                "arms": [{"name": c.arm.name, "state": c.sm.state.value, "clock_s": c.clock, "views": c.views,
+                          "failed": c.arm.failed, "fail_reason": c.arm.fail_reason} for c in self.ctx],
+                "map": {"tracks": len(self.map.tracks), "confirmed": len(self.map.confirmed()),
+                        "pollinated": sum(t.pollinated for t in self.map.tracks.values())},
+                "displacements": len(self.world.displacement_events),
+                "coverage_seen": self.coverage.fraction_seen}
+
+
+def reachable_flowers(world: SimWorld, arms: list[Arm], cfg: CommanderConfig) -> dict[int, list[str]]:
+    """Ground truth: flower id -> arms that can pollinate it (true pose, same planner)."""
+    out: dict[int, list[str]] = {}
+    for fid in world.flowers:
+        c, R = world.flower_pose(fid, 0.0)
+        for a in arms:
+            q_keep = a.q.copy()
+            ok = plan_pollination(a, c, R[:, 2], cfg.standoff_m, cfg.approach_tilts_deg) is not None
+            a.q = q_keep
+            if ok:
+                out.setdefault(fid, []).append(a.name)
+    return out

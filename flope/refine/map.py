@@ -1,0 +1,341 @@
+"""The global flower map: tracks, one-to-one association, lifecycle, crash-safe storage.
+
+Conventions (docs/conventions.md): metres, world frame, OpenCV cameras, facing = third column
+of ``R_world_flower``.
+
+Each frame's measurements are associated with at most one track each and each track takes at
+most one measurement (Hungarian assignment, ``scipy.optimize.linear_sum_assignment``) on a
+gated Mahalanobis distance ``(z − x)ᵀ (P + R)⁻¹ (z − x)`` (χ²₃ 99.9 % gate, plus a hard
+``max_assoc_dist_m``). Measurements without a depth fix are associated in the image (pixel
+distance of the track's projection) and update the rotation only.
+
+Track lifecycle: *tentative* on birth → *confirmed* after ``confirm_hits`` hits → *dropped*
+when a tentative track misses ``drop_tentative_misses`` frames in which it should have been
+seen (in view, in depth range, not occluded by a nearer surface in the depth image), or a
+confirmed one ``drop_confirmed_misses`` in a row. Pollinated tracks are never dropped.
+Confidence ∈ (0, 1] falls with the covariance: ``exp(−½((σ_p/σ_p0)² + (σ_r/σ_r0)²))``.
+
+Storage: ``save(path)`` writes JSON atomically (``flope.io_utils``); with ``autosave_path``
+every update is on disk before :meth:`FlowerMap.update` returns, so a crash (kill -9) at any
+point loses nothing that was reported as done; :meth:`FlowerMap.load` resumes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from ..errors import FormatError
+from ..geometry.camera import PinholeCamera
+from ..io_utils import read_json, write_json_atomic
+from .filters import (CHI2_3_999, DEFAULT_ROTATION_FILTER, PositionKF, make_rotation_filter,
+                      rotation_filter_from_json)
+from .measurement import MeasurementLike, truth_id
+
+MAP_FORMAT = "flope.flower_map/1"
+TENTATIVE, CONFIRMED, DROPPED = "tentative", "confirmed", "dropped"
+
+
+@dataclass
+class MapConfig:
+    rotation_filter: str = DEFAULT_ROTATION_FILTER
+    gate_chi2: float = CHI2_3_999
+    max_assoc_dist_m: float = 0.04
+    pixel_gate_px: float = 12.0          # for measurements without depth (at the frame's resolution)
+    confirm_hits: int = 3
+    drop_tentative_misses: int = 3
+    drop_confirmed_misses: int = 12
+    min_score: float = 0.25
+    sigma_p_ref_m: float = 0.003
+    sigma_r_ref_rad: float = float(np.radians(6.0))
+    ready_sigma_p_m: float = 0.004
+    ready_sigma_r_rad: float = float(np.radians(7.0))
+    ready_min_hits: int = 6
+    merge_dist_m: float = 0.012
+    visible_depth_range_m: tuple[float, float] = (0.08, 0.45)
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass(eq=False)
+class FlowerTrack:
+    id: int
+    pos: PositionKF
+    rot: object  # SphereFacingFilter | R9RotationFilter
+    status: str = TENTATIVE
+    hits: int = 1
+    misses: int = 0
+    consecutive_misses: int = 0
+    born_t: float = 0.0
+    last_t: float = 0.0
+    pollinated: bool = False
+    attempts: int = 0
+    view_dirs: list = field(default_factory=list)   # unit flower->camera directions (world), last 32
+    truth_votes: dict = field(default_factory=dict)  # simulation-only scoring: sim_truth_id -> count
+
+    @property
+    def position_world(self) -> np.ndarray:
+        return self.pos.x.copy()
+
+    @property
+    def facing_world(self) -> np.ndarray:
+        return self.rot.facing
+
+    @property
+    def R_world_flower(self) -> np.ndarray:
+        return self.rot.R_world_flower
+
+    @property
+    def sigma_p_m(self) -> float:
+        return self.pos.sigma_m
+
+    @property
+    def sigma_r_rad(self) -> float:
+        return self.rot.sigma_rad
+
+    def confidence(self, cfg: MapConfig) -> float:
+        a = (self.sigma_p_m / cfg.sigma_p_ref_m) ** 2 + (self.sigma_r_rad / cfg.sigma_r_ref_rad) ** 2
+        return float(np.exp(-0.5 * a))
+
+    def ready(self, cfg: MapConfig) -> bool:
+        """Confirmed and certain enough to start a pollination attempt."""
+        return (self.status == CONFIRMED and self.hits >= cfg.ready_min_hits
+                and self.sigma_p_m <= cfg.ready_sigma_p_m and self.sigma_r_rad <= cfg.ready_sigma_r_rad)
+
+    def majority_truth(self) -> int:
+        """Simulation scoring only: the ground-truth flower most of its measurements came from."""
+        if not self.truth_votes:
+            return -1
+        k, v = max(self.truth_votes.items(), key=lambda kv: kv[1])
+        return int(k)
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "pos": self.pos.to_json(), "rot": self.rot.to_json(), "status": self.status,
+                "hits": self.hits, "misses": self.misses, "consecutive_misses": self.consecutive_misses,
+                "born_t": self.born_t, "last_t": self.last_t, "pollinated": self.pollinated,
+                "attempts": self.attempts, "view_dirs": [list(map(float, v)) for v in self.view_dirs],
+                "truth_votes": {str(k): v for k, v in self.truth_votes.items()}}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "FlowerTrack":
+        return cls(int(d["id"]), PositionKF.from_json(d["pos"]), rotation_filter_from_json(d["rot"]), d["status"],
+                   int(d["hits"]), int(d["misses"]), int(d["consecutive_misses"]), float(d["born_t"]),
+                   float(d["last_t"]), bool(d["pollinated"]), int(d["attempts"]),
+                   [np.asarray(v, float) for v in d["view_dirs"]],
+                   {int(k): int(v) for k, v in d["truth_votes"].items()})
+
+
+class FlowerMap:
+    """All flowers seen so far (see the module docstring)."""
+
+    def __init__(self, config: MapConfig | None = None, autosave_path: str | Path | None = None):
+        self.config = config or MapConfig()
+        self.tracks: dict[int, FlowerTrack] = {}
+        self.next_id = 0
+        self.seq = 0           # number of completed updates (frames) applied
+        self.t = 0.0
+        self.autosave_path = None if autosave_path is None else Path(autosave_path)
+
+    # ------------------------------------------------------------------ queries
+    def active(self) -> list[FlowerTrack]:
+        return [t for t in self.tracks.values() if t.status != DROPPED]
+
+    def confirmed(self) -> list[FlowerTrack]:
+        return [t for t in self.tracks.values() if t.status == CONFIRMED]
+
+    def ready_unpollinated(self) -> list[FlowerTrack]:
+        return [t for t in self.confirmed() if not t.pollinated and t.ready(self.config)]
+
+    # ------------------------------------------------------------------ update
+    def _new_track(self, m: MeasurementLike, t: float, view_dir: np.ndarray | None) -> FlowerTrack:
+        tr = FlowerTrack(self.next_id, PositionKF.from_measurement(m.position_world, m.cov_position_world),
+                         make_rotation_filter(self.config.rotation_filter, np.asarray(m.R_world_flower, float),
+                                              float(m.rot_sigma_rad)), born_t=t, last_t=t)
+        if view_dir is not None:
+            tr.view_dirs.append(view_dir)
+        tid = truth_id(m)
+        tr.truth_votes[tid] = 1
+        self.tracks[tr.id] = tr
+        self.next_id += 1
+        return tr
+
+    def _visible(self, tr: FlowerTrack, camera: PinholeCamera, world_from_camera: np.ndarray,
+                 depth: np.ndarray | None) -> bool:
+        uv, z = camera.project_world(tr.pos.x, world_from_camera)
+        lo, hi = self.config.visible_depth_range_m
+        if not (lo <= z <= hi):
+            return False
+        m = 4
+        if not (m <= uv[0] < camera.width - m and m <= uv[1] < camera.height - m):
+            return False
+        if depth is not None:
+            u, v = int(round(uv[0])), int(round(uv[1]))
+            win = depth[max(0, v - 2):v + 3, max(0, u - 2):u + 3]
+            win = win[win > 0]
+            if win.size and np.median(win) < z - 0.02:
+                return False  # something nearer is in front of it: occluded, not missed
+        # facing away from the camera: the estimator is not expected to see it
+        cam = np.asarray(world_from_camera)[:3, 3]
+        d = cam - tr.pos.x
+        if np.dot(d / np.linalg.norm(d), tr.facing_world) < -0.2:
+            return False
+        return True
+
+    def update(self, measurements: Sequence[MeasurementLike], t: float, camera: PinholeCamera | None = None,
+               world_from_camera: np.ndarray | None = None, depth: np.ndarray | None = None) -> list[tuple[int, int]]:
+        """Fuse one frame's measurements. Returns (measurement index, track id) pairs.
+
+        ``camera`` and ``world_from_camera`` (the frame's) enable miss counting and the
+        pixel association of measurements without depth; ``depth`` (the frame's measured
+        z-depth) lets occluded tracks not count as missed.
+        """
+        cfg = self.config
+        dt = max(0.0, t - self.t)
+        self.t = max(self.t, t)
+        ms = [m for m in measurements if float(m.score) >= cfg.min_score]
+        idx_of = [i for i, m in enumerate(measurements) if float(m.score) >= cfg.min_score]
+        active = self.active()
+        for tr in active:
+            tr.pos.predict(dt)
+            tr.rot.predict(dt)
+        cam_pos = None if world_from_camera is None else np.asarray(world_from_camera, float)[:3, 3]
+        pairs: list[tuple[int, int]] = []
+        used_tracks: set[int] = set()
+        # --- 3D association (depth-valid measurements)
+        iv = [k for k, m in enumerate(ms) if bool(m.depth_valid)]
+        if iv and active:
+            C = np.full((len(iv), len(active)), 1e9)
+            for a, k in enumerate(iv):
+                m = ms[k]
+                z = np.asarray(m.position_world, float)
+                for b, tr in enumerate(active):
+                    if np.linalg.norm(z - tr.pos.x) > cfg.max_assoc_dist_m:
+                        continue
+                    d2 = tr.pos.mahalanobis2(z, np.asarray(m.cov_position_world, float))
+                    if d2 <= cfg.gate_chi2:
+                        C[a, b] = d2 + (0.0 if tr.status == CONFIRMED else 0.5)
+            rows, cols = linear_sum_assignment(C)
+            assigned = {}
+            for r, c in zip(rows, cols):
+                if C[r, c] < 1e8:
+                    assigned[iv[r]] = active[c]
+        else:
+            assigned = {}
+        # --- image association (no depth): project tracks, gate in pixels
+        ip = [k for k, m in enumerate(ms) if not bool(m.depth_valid)]
+        if ip and active and camera is not None and world_from_camera is not None:
+            taken = {tr.id for tr in assigned.values()}
+            free = [tr for tr in active if tr.id not in taken]
+            if free:
+                P = np.stack([tr.pos.x for tr in free])
+                uv, z = camera.project_world(P, world_from_camera)
+                C = np.full((len(ip), len(free)), 1e9)
+                for a, k in enumerate(ip):
+                    c = np.asarray(ms[k].center_px, float)
+                    dpx = np.linalg.norm(uv - c[None], axis=1)
+                    ok = (z > 0) & (dpx <= cfg.pixel_gate_px)
+                    C[a, ok] = dpx[ok]
+                rows, cols = linear_sum_assignment(C)
+                for r, c in zip(rows, cols):
+                    if C[r, c] < 1e8:
+                        assigned[ip[r]] = free[c]
+        # --- apply updates
+        for k, m in enumerate(ms):
+            view_dir = None
+            if cam_pos is not None:
+                ref = np.asarray(m.position_world, float)
+                d = cam_pos - ref
+                if np.linalg.norm(d) > 1e-9:
+                    view_dir = d / np.linalg.norm(d)
+            tr = assigned.get(k)
+            if tr is None:
+                if bool(m.depth_valid):
+                    tr = self._new_track(m, t, view_dir)
+                    pairs.append((idx_of[k], tr.id))
+                    used_tracks.add(tr.id)
+                continue
+            if bool(m.depth_valid):
+                tr.pos.update(np.asarray(m.position_world, float), np.asarray(m.cov_position_world, float))
+            tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
+            tr.hits += 1
+            tr.consecutive_misses = 0
+            tr.last_t = t
+            if view_dir is not None:
+                tr.view_dirs.append(view_dir)
+                del tr.view_dirs[:-32]
+            tid = truth_id(m)
+            tr.truth_votes[tid] = tr.truth_votes.get(tid, 0) + 1
+            if tr.status == TENTATIVE and tr.hits >= cfg.confirm_hits:
+                tr.status = CONFIRMED
+            pairs.append((idx_of[k], tr.id))
+            used_tracks.add(tr.id)
+        # --- misses
+        if camera is not None and world_from_camera is not None:
+            for tr in active:
+                if tr.id in used_tracks or tr.pollinated:
+                    continue
+                if self._visible(tr, camera, world_from_camera, depth):
+                    tr.misses += 1
+                    tr.consecutive_misses += 1
+                    if tr.status == TENTATIVE and tr.consecutive_misses >= cfg.drop_tentative_misses:
+                        tr.status = DROPPED
+                    elif tr.status == CONFIRMED and tr.consecutive_misses >= cfg.drop_confirmed_misses:
+                        tr.status = DROPPED
+        self._merge_duplicates()
+        self.seq += 1
+        if self.autosave_path is not None:
+            self.save(self.autosave_path)
+        return pairs
+
+    def _merge_duplicates(self) -> None:
+        conf = [t for t in self.active()]
+        for i, a in enumerate(conf):
+            for b in conf[i + 1:]:
+                if a.status == DROPPED or b.status == DROPPED:
+                    continue
+                if np.linalg.norm(a.pos.x - b.pos.x) < self.config.merge_dist_m and \
+                        a.pos.mahalanobis2(b.pos.x, b.pos.P) < self.config.gate_chi2:
+                    keep, drop = (a, b) if a.hits >= b.hits else (b, a)
+                    if drop.pollinated:
+                        keep.pollinated = True
+                    keep.attempts += drop.attempts
+                    for k, v in drop.truth_votes.items():
+                        keep.truth_votes[k] = keep.truth_votes.get(k, 0) + v
+                    drop.status = DROPPED
+
+    def mark_pollinated(self, track_id: int) -> None:
+        self.tracks[track_id].pollinated = True
+        if self.autosave_path is not None:
+            self.save(self.autosave_path)
+
+    # ------------------------------------------------------------------ storage
+    def to_json(self) -> dict:
+        return {"format": MAP_FORMAT, "units": "m", "seq": self.seq, "t": self.t, "next_id": self.next_id,
+                "config": self.config.to_json(), "tracks": [tr.to_json() for tr in self.tracks.values()]}
+
+    def save(self, path: str | Path) -> None:
+        """Atomic: a reader (or a crash) sees the previous file or this one, never a mix."""
+        write_json_atomic(path, self.to_json(), indent=None)
+
+    @classmethod
+    def load(cls, path: str | Path, autosave: bool = True) -> "FlowerMap":
+        path = Path(path)
+        d = read_json(path)
+        if not isinstance(d, dict) or d.get("format") != MAP_FORMAT:
+            raise FormatError(path, "format", f"expected {MAP_FORMAT!r}, got {d.get('format') if isinstance(d, dict) else d!r}")
+        cfgd = dict(d["config"])
+        cfgd["visible_depth_range_m"] = tuple(cfgd["visible_depth_range_m"])
+        m = cls(MapConfig(**cfgd), autosave_path=path if autosave else None)
+        try:
+            for td in d["tracks"]:
+                tr = FlowerTrack.from_json(td)
+                m.tracks[tr.id] = tr
+        except (KeyError, TypeError, ValueError) as e:
+            raise FormatError(path, "tracks", f"malformed track: {e}") from None
+        m.seq, m.t, m.next_id = int(d["seq"]), float(d["t"]), int(d["next_id"])
+        return m

@@ -1,0 +1,118 @@
+"""Global flower map: one-to-one association, lifecycle, crash-safe storage."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flope.geometry.rotations import frame_from_z
+from flope.refine import FlowerMap, MapConfig, Measurement
+from flope.refine.map import CONFIRMED, DROPPED
+
+
+def meas(p, n, rng, sigma=0.002, truth=-1, rot_deg=20.0):
+    cov = np.eye(3) * sigma ** 2
+    z = np.asarray(p, float) + rng.normal(0, sigma, 3)
+    nn = np.asarray(n, float) + rng.normal(0, np.radians(rot_deg), 3)
+    return Measurement(z, frame_from_z(nn / np.linalg.norm(nn)), cov, np.radians(rot_deg), True, 0.9,
+                       np.zeros(2), sim_truth_id=truth)
+
+
+def test_association_does_not_swap_two_nearby_flowers(rng):
+    a, b = np.array([0.0, 0.0, 0.6]), np.array([0.025, 0.0, 0.6])   # 2.5 cm apart (a cluster)
+    fmap = FlowerMap(MapConfig())
+    for k in range(40):
+        ms = [meas(a, [1, 0, 0], rng, truth=0), meas(b, [0, 1, 0], rng, truth=1)]
+        if k % 2:
+            ms = ms[::-1]
+        fmap.update(ms, float(k))
+    conf = fmap.confirmed()
+    assert len(conf) == 2
+    for tr in conf:
+        assert len(tr.truth_votes) == 1, f"track {tr.id} mixed measurements {tr.truth_votes}"
+        true = a if tr.majority_truth() == 0 else b
+        assert np.linalg.norm(tr.position_world - true) < 0.002
+
+
+def test_one_measurement_per_track_per_frame(rng):
+    fmap = FlowerMap(MapConfig())
+    p = np.array([0.0, 0.0, 0.5])
+    fmap.update([meas(p, [1, 0, 0], rng)], 0.0)
+    pairs = fmap.update([meas(p, [1, 0, 0], rng), meas(p, [1, 0, 0], rng)], 1.0)
+    assert len({tid for _, tid in pairs}) == 2  # the second one starts another (tentative) track
+
+
+def test_false_positive_track_is_dropped_and_real_one_confirmed(rng):
+    from flope.geometry.camera import PinholeCamera
+    from flope.geometry.rotations import look_at_world_from_camera
+
+    cam = PinholeCamera(320, 180, 161.0, 161.0, 159.5, 89.5)
+    p_real, p_fp = np.array([0.0, 0.0, 0.6]), np.array([0.03, 0.02, 0.6])
+    T = look_at_world_from_camera([0.0, -0.25, 0.6], [0.0, 0.0, 0.6])
+    fmap = FlowerMap(MapConfig())
+    fmap.update([meas(p_real, [0, -1, 0], rng), meas(p_fp, [0, -1, 0], rng)], 0.0, cam, T)
+    for k in range(1, 8):
+        fmap.update([meas(p_real, [0, -1, 0], rng)], float(k), cam, T)
+    st = sorted((t.status for t in fmap.tracks.values()))
+    assert st == [CONFIRMED, DROPPED]
+
+
+def test_save_load_roundtrip(tmp_path, rng):
+    fmap = FlowerMap(MapConfig(rotation_filter="r9"), autosave_path=tmp_path / "map.json")
+    for k in range(5):
+        fmap.update([meas([0, 0, 0.5], [1, 0, 0], rng)], float(k))
+    fmap.mark_pollinated(0)
+    m2 = FlowerMap.load(tmp_path / "map.json")
+    assert m2.seq == 5 and m2.tracks[0].pollinated
+    assert np.allclose(m2.tracks[0].position_world, fmap.tracks[0].position_world)
+    assert np.allclose(m2.tracks[0].R_world_flower, fmap.tracks[0].R_world_flower)
+
+
+WRITER = textwrap.dedent("""
+    import sys, numpy as np
+    from flope.geometry.rotations import frame_from_z
+    from flope.refine import FlowerMap, MapConfig, Measurement
+    path = sys.argv[1]
+    rng = np.random.default_rng(0)
+    fmap = FlowerMap.load(path) if __import__('os').path.exists(path) else FlowerMap(MapConfig(), autosave_path=path)
+    k = fmap.seq
+    while True:
+        ms = [Measurement(np.array([0.1 * j, 0, 0.5]) + rng.normal(0, 0.002, 3), frame_from_z(np.array([1.0, 0, 0])),
+                          np.eye(3) * 4e-6, 0.3) for j in range(20)]
+        fmap.update(ms, float(k))   # autosaves before returning
+        k += 1
+        print(k, flush=True)
+""")
+
+
+def test_map_survives_kill_between_updates(tmp_path):
+    path = tmp_path / "map.json"
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env)
+    done = 0
+    t0 = time.time()
+    while done < 15 and time.time() - t0 < 60:
+        line = proc.stdout.readline()
+        if line:
+            done = int(line)
+    os.kill(proc.pid, signal.SIGKILL)   # mid-run, possibly in the middle of a save
+    proc.wait()
+    assert done >= 15
+    json.loads(path.read_text())        # never half-written
+    m = FlowerMap.load(path)
+    assert m.seq >= done                # everything reported as done is on disk
+    assert len(m.tracks) == 20 and all(t.hits == m.seq for t in m.tracks.values())
+    # it resumes where it stopped
+    proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env)
+    first = int(proc.stdout.readline())
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert first == m.seq + 1
