@@ -35,7 +35,7 @@ def _plant(folder: Path, seed: int, held_out: bool, console: Console):
 
 
 def run_demo(out: Path, views: int = 24, seed: int = 0, console: Console | None = None, progress_factory=None,
-             eval_views: int = 12, pollinate: bool = True) -> dict:
+             eval_views: int = 12, pollinate: bool = True, pollinate_frames: int = 150) -> dict:
     """Run every stage on the embedded plant; print and return a summary."""
     from .dataset import BopDataset, RenderConfig, make_contact_sheet, render_dataset
 
@@ -87,14 +87,18 @@ def run_demo(out: Path, views: int = 24, seed: int = 0, console: Console | None 
     if pollinate:
         console.print("[bold][4/4] refinement + Commander: pollination on the simulated UR5 (Table II)[/bold]")
         from .commander import pollinate_runs
-        from .commander.table import format_table2
+        from .commander.table import format_table
 
         doc = pollinate_runs(out / "plant", robot="ur5", runs=1, searches=("nbv",), seed=seed, out=out / "pollinate",
+                             max_frames=pollinate_frames,
                              progress=lambda s: console.print("    " + s, markup=False, highlight=False))
-        console.print(format_table2(doc), markup=False, highlight=False)
+        console.print(format_table(doc["results"]))
+        console.print(f"    measurements: {doc['measurement_source']}; run log: "
+                      f"flope pollinate-view {out / 'pollinate' / 'log_ur5_nbv_0'}", markup=False, highlight=False)
         results["pollinate"] = str(out / "pollinate")
         for label, r in doc["results"].items():
             a = r["agg"]
-            t.add_row(f"pollination ({label})", f"attempt {a['attempt_rate']['mean']:.1f}%, success {a['success_rate']['mean']:.1f}%")
+            t.add_row(f"pollination ({label})", f"attempt {a['attempt_rate']:.1f}%, success {a['success_rate']:.1f}%, "
+                                                f"{a['time_per_flower_s']:.0f} s per flower (simulated)")
     console.print(t)
     return results
