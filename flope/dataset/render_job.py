@@ -74,7 +74,9 @@ class ViewRenderer:
     """Renders and writes single views of one scene (one per process)."""
 
     def __init__(self, scene: Scene, cfg: RenderConfig, root: Path):
-        from ..render import prepare_gaussians
+        from ..render import prepare_gaussians, warmup
+
+        warmup()  # compile / load the kernels now, so the per-view timings measure rendering
 
         self.scene, self.cfg, self.root = scene, cfg, root
         self.cam = cfg.camera()
