@@ -63,3 +63,24 @@ def test_arm_failure_mid_run_the_others_go_on_and_log_opens(plant, tmp_path):
     assert any(e.get("fault") == "arm failed" for e in summary["events"])
     assert all(not a["failed"] for n, a in states.items() if n != "arm3")
     assert summary["frames"] == 14   # the other five arms used the whole budget
+
+
+def test_closed_loop_on_the_real_estimator(plant):
+    """The Commander fed by P(I, D) itself (committed PoseNet, depth uplift, uncertainty) on
+    exact-teacher masks, not by the simulation source."""
+    from flope.commander.estimator_source import EstimatorSource
+
+    world = SimWorld(plant, WorldConfig(width=320, height=180, displacement=False), seed=0)
+    arms = make_robot("ur5")
+    cfg = CommanderConfig(search="nbv", max_frames=60, time_budget_s=300.0,
+                          faults=FaultConfig(p_frame_drop=0.0, p_depth_dropout=0.0))
+    reach = reachable_flowers(world, arms, cfg)
+    src = EstimatorSource(detector="exact")
+    com = Commander(world, arms, cfg, source=src, seed=0)
+    summary = com.run()
+    m = run_metrics(summary, reach)
+    assert src.n_frames == summary["frames"] - sum(1 for e in summary["events"] if e.get("fault") == "missed frame")
+    assert m["successes"] >= 2, summary["attempts"]
+    for a in summary["attempts"]:
+        if a["success"]:
+            assert a["tip_error_mm"] <= cfg.criteria.pos_tol_m * 1000 and a["angle_error_deg"] <= cfg.criteria.angle_tol_deg

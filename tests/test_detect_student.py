@@ -104,6 +104,11 @@ def test_tiny_training_run_offline(trained):
     assert (trained.parent / "ultralytics" / "weights" / "best.pt").exists()
     assert (trained.parent / "train.json").exists()
     assert trained.stat().st_size < 8e6  # fp16, a few MB
+    # one optimizer step per batch (Ultralytics' nbs=64 would accumulate 64 / batch batches)
+    import yaml
+
+    args = yaml.safe_load((trained.parent / "ultralytics" / "args.yaml").read_text())
+    assert args["nbs"] == args["batch"]
 
 
 def test_detector_output_at_original_resolution(trained, synthetic_dataset):

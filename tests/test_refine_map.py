@@ -40,6 +40,24 @@ def test_association_does_not_swap_two_nearby_flowers(rng):
         assert np.linalg.norm(tr.position_world - true) < 0.002
 
 
+def test_track_of_a_pollinated_flower_seen_again_joins_it(rng):
+    # a pollinated flower re-detected 13 mm off (a close, biased view, outside its gate) is not a new target
+    p = np.array([0.0, 0.0, 0.5])
+    fmap = FlowerMap(MapConfig())
+    for k in range(8):
+        fmap.update([meas(p, [1, 0, 0], rng, sigma=0.0005)], float(k))
+    (done,) = fmap.confirmed()
+    fmap.mark_pollinated(done.id)
+    for k in range(8, 16):
+        fmap.update([meas(p + [0.0, 0.013, 0.0], [1, 0, 0], rng, sigma=0.0003)], float(k))
+    assert [t.id for t in fmap.active()] == [done.id]
+    assert fmap.ready_unpollinated() == []
+    # a neighbour 3 cm away (flowers are >= 2 cm apart) stays its own flower
+    for k in range(16, 26):
+        fmap.update([meas(p + [0.0, 0.03, 0.0], [1, 0, 0], rng, sigma=0.0005)], float(k))
+    assert len(fmap.ready_unpollinated()) == 1
+
+
 def test_one_measurement_per_track_per_frame(rng):
     fmap = FlowerMap(MapConfig())
     p = np.array([0.0, 0.0, 0.5])

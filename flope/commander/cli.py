@@ -31,7 +31,10 @@ def pollinate(scene: Annotated[Path, typer.Argument(help="Scene folder (gaussian
               time_budget: Annotated[float, typer.Option(help="Simulated robot time per run (s).")] = 600.0,
               faults: Annotated[bool, typer.Option(help="Frame drops, depth dropouts, (StickBug) an arm failure.")] = True,
               displacement: Annotated[bool, typer.Option(help="Arm links that touch a flower push it.")] = True,
-              sway: Annotated[float, typer.Option(help="Flower sway amplitude (m).")] = 0.0015) -> None:
+              sway: Annotated[float, typer.Option(help="Flower sway amplitude (m).")] = 0.0015,
+              source: Annotated[str, typer.Option(help="Measurements: 'estimator' (the real P(I,D): PoseNet + depth "
+                                                       "uplift on exact-teacher masks), 'student' (P(I,D) on the "
+                                                       "YOLO student's detections) or 'oracle' (simulated: truth + noise).")] = "estimator") -> None:
     """Closed-loop pollination in simulation; prints Table II beside the paper's numbers."""
     from .pollinate import pollinate_runs
     from .table import format_table
@@ -42,10 +45,18 @@ def pollinate(scene: Annotated[Path, typer.Argument(help="Scene folder (gaussian
     if search not in ("nbv", "random", "both"):
         console.print(f"[red]error:[/red] --search must be nbv, random or both, got {search!r}")
         raise typer.Exit(2)
+    if source not in ("estimator", "student", "oracle"):
+        console.print(f"[red]error:[/red] --source must be estimator, student or oracle, got {source!r}")
+        raise typer.Exit(2)
     searches = ("nbv", "random") if search == "both" else (search,)
     try:
+        est = None
+        if source != "oracle":
+            from .estimator_source import EstimatorSource
+
+            est = EstimatorSource(detector="exact" if source == "estimator" else "student")
         doc = pollinate_runs(scene, robot, runs, searches, seed, out, width, height, max_frames, time_budget,
-                             faults, displacement, sway, progress=lambda m: console.print(m))
+                             faults, displacement, sway, progress=lambda m: console.print(m), estimator=est)
     except FlopeError as e:
         console.print(f"[red]error:[/red] {e}")
         raise typer.Exit(2)

@@ -66,6 +66,10 @@ class CommanderConfig:
     servo_max_steps: int = 8
     servo_max_lost: int = 2
     servo_gate_m: float = 0.02
+    # what the servo steers to: "track" = the target's filtered position once this frame's
+    # measurement is fused into it (falls back to the measurement when it went to another
+    # track); "measurement" = the raw live measurement
+    servo_live: str = "track"
     press_m: float = 0.001
     approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
     max_attempts_per_track: int = 1
@@ -169,6 +173,8 @@ class Commander:
         if isinstance(self.source, OracleNoisyEstimator):
             ms = self.source.measure(frame.flower_id, frame.depth, frame.camera, frame.world_from_camera,
                                      self.world.truth(t))
+        elif hasattr(self.source, "measure_frame"):  # e.g. EstimatorSource (the real P(I, D))
+            ms = list(self.source.measure_frame(frame))
         else:
             ms = list(self.source(frame.rgb, frame.depth, frame.K, frame.world_from_camera))
         pairs = self.map.update(ms, t, frame.camera, frame.world_from_camera, frame.depth)
@@ -316,7 +322,7 @@ class Commander:
         cam_from_world = np.linalg.inv(T)
         z_live = float((cam_from_world[:3, :3] @ c.live + cam_from_world[:3, 3])[2])
         Kinv = np.linalg.inv(frame.K)
-        best, best_d = None, self.cfg.servo_gate_m
+        best, best_d, best_tid = None, self.cfg.servo_gate_m, None
         for m, tid in pairs:
             if bool(m.depth_valid):
                 p = np.asarray(m.position_world, float)
@@ -325,7 +331,7 @@ class Commander:
                 p = T[:3, :3] @ (z_live * (Kinv @ np.array([uv[0], uv[1], 1.0]))) + T[:3, 3]
             dd = float(np.linalg.norm(p - c.live))
             if dd < best_d:
-                best, best_d = p, dd
+                best, best_d, best_tid = p, dd, tid
         c.steps += 1
         if self.debug:
             near = [float(np.linalg.norm(np.asarray(m.position_world) - c.live)) for m, _ in pairs]
@@ -342,6 +348,8 @@ class Commander:
                         x.unreachable.add(c.target)
                 c.sm.on("lost", c.clock)
             return
+        if self.cfg.servo_live == "track" and best_tid == c.target and tr is not None:
+            best = tr.position_world.copy()  # the filter's estimate, this frame's measurement fused in
         c.live = best
         c.lost = 0
         d = -tr.facing_world if tr is not None else c.approach_dir

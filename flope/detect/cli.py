@@ -51,6 +51,8 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
                    val_fraction: float = typer.Option(0.1, help="Share of DATASET's views kept for validation when --val is not given."),
                    hours: Optional[float] = typer.Option(None, help="Train for this wall time instead of --epochs (Ultralytics 'time')."),
                    close_mosaic: int = typer.Option(10, help="Final epochs without mosaic augmentation."),
+                   nbs: Optional[int] = typer.Option(None, help="Ultralytics nominal batch size (gradient accumulation to nbs); default: --batch, one optimizer step per batch."),
+                   cache: bool = typer.Option(False, "--cache", help="Keep the resized training images in RAM (Ultralytics cache=ram)."),
                    commit: bool = typer.Option(False, "--commit", help="Also copy detector.pt to the committed student path."),
                    overwrite: bool = typer.Option(False, help="Replace an existing OUT/detector.pt.")) -> None:
     """Distil a teacher's labels into a YOLO11n-seg student (Ultralytics, offline)."""
@@ -63,8 +65,8 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
     try:
         p = train(dataset, out, teacher=teacher, val_dataset=val, epochs=epochs, imgsz=imgsz, batch=batch, model=model,
                   pretrained=pretrained, device=device, workers=workers, seed=seed, val_fraction=val_fraction,
-                  overwrite=overwrite, command=cmd, close_mosaic=close_mosaic,
-                  **({"time": hours} if hours else {}))
+                  overwrite=overwrite, command=cmd, close_mosaic=close_mosaic, nbs=nbs,
+                  **({"time": hours} if hours else {}), **({"cache": "ram"} if cache else {}))
     except FlopeError as e:
         _fail(e)
     console.print(f"wrote {p}")

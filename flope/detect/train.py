@@ -48,11 +48,15 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
                    epochs: int = 60, imgsz: int = 640, batch: int = 16, model: str = "yolo11n-seg.yaml",
                    pretrained: str | Path | None = None, device: str | None = None, workers: int = 2, seed: int = 0,
                    val_fraction: float = 0.1, patience: int = 100, plots: bool = False, overwrite: bool = False,
+                   nbs: int | None = None,
                    command: str | None = None, verbose: bool = False, **ultralytics_args) -> Path:
     """Train the student on ``dataset`` (path or BopDataset) labelled by ``teacher``; returns
     ``OUT/detector.pt``. ``ultralytics_args`` go to ``YOLO.train`` unchanged (e.g. ``mosaic=0.5``,
     ``fraction=0.1``, ``val=False``). ``pretrained``: a local Ultralytics ``.pt`` to start from
-    (trusted file, read by Ultralytics); None trains from scratch."""
+    (trusted file, read by Ultralytics); None trains from scratch. ``nbs``: Ultralytics' nominal
+    batch size; it accumulates gradients over ``nbs / batch`` batches per optimizer step (its
+    default 64 gives only ~150 steps in 30 CPU epochs of 300 views at batch 16, far too few from
+    scratch), so flope defaults it to ``batch``: one step per batch."""
     out = Path(out_dir).resolve()
     if (out / "detector.pt").exists() and not overwrite:
         raise OutputExistsError(f"{out / 'detector.pt'}: exists; pass overwrite=True (--overwrite)")
@@ -71,7 +75,8 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
     yolo = YOLO(model, task="segment", verbose=verbose)
     args = dict(data=str(data_yaml), epochs=int(epochs), imgsz=int(imgsz), batch=int(batch),
                 device=ultralytics_device(device), workers=int(workers), seed=int(seed), amp=False, plots=plots,
-                project=str(out), name="ultralytics", exist_ok=True, patience=int(patience), verbose=verbose)
+                project=str(out), name="ultralytics", exist_ok=True, patience=int(patience), verbose=verbose,
+                nbs=int(nbs) if nbs else int(batch))
     if pretrained:
         args["pretrained"] = str(pretrained)
     args.update(ultralytics_args)
@@ -83,7 +88,7 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
         results = {k: float(v) for k, v in metrics.results_dict.items()}
     meta = {"imgsz": int(imgsz), "epochs": int(epochs), "model": str(model), "pretrained": str(pretrained) if pretrained else None,
             "dataset": dataset_root(ds), "val_dataset": str(val_dataset) if val_dataset is not None else None,
-            "teacher": t.config(), "seed": int(seed), "val_metrics": results, "command": command}
+            "teacher": t.config(), "seed": int(seed), "nbs": int(nbs) if nbs else int(batch), "val_metrics": results, "command": command}
     ckpt_path = save_checkpoint(yolo.model, out / "detector.pt", meta=meta)
     write_json_atomic(out / "train.json", dict(meta, format="flope.detector_train/1", batch=int(batch),
                                                ultralytics_args={k: str(v) for k, v in ultralytics_args.items()},

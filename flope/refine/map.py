@@ -56,6 +56,10 @@ class MapConfig:
     ready_sigma_r_rad: float = float(np.radians(7.0))
     ready_min_hits: int = 6
     merge_dist_m: float = 0.012
+    # a track this close to a pollinated one is the same flower seen again (flower centres are a
+    # flower diameter, >= 2 cm, apart): merged into it whatever the covariances say, so the
+    # Commander does not go back to a flower it has done
+    pollinated_merge_dist_m: float = 0.015
     visible_depth_range_m: tuple[float, float] = (0.08, 0.45)
 
     def to_json(self) -> dict:
@@ -298,8 +302,15 @@ class FlowerMap:
             for b in conf[i + 1:]:
                 if a.status == DROPPED or b.status == DROPPED:
                     continue
-                if np.linalg.norm(a.pos.x - b.pos.x) < self.config.merge_dist_m and \
-                        a.pos.mahalanobis2(b.pos.x, b.pos.P) < self.config.gate_chi2:
+                d = float(np.linalg.norm(a.pos.x - b.pos.x))
+                if (a.pollinated or b.pollinated) and d < self.config.pollinated_merge_dist_m:
+                    keep, drop = (a, b) if a.pollinated else (b, a)
+                    keep.attempts += drop.attempts
+                    for k, v in drop.truth_votes.items():
+                        keep.truth_votes[k] = keep.truth_votes.get(k, 0) + v
+                    drop.status = DROPPED
+                    continue
+                if d < self.config.merge_dist_m and a.pos.mahalanobis2(b.pos.x, b.pos.P) < self.config.gate_chi2:
                     keep, drop = (a, b) if a.hits >= b.hits else (b, a)
                     if drop.pollinated:
                         keep.pollinated = True
