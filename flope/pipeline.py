@@ -4,7 +4,8 @@
 2. synthetic data: a labelled BOP dataset of the training plant and its contact sheet;
 3. estimator P(I, D): Table I single-shot on views of the held-out plant (teacher path, and
    the student path when a student detector is committed);
-4. refinement + Commander: a closed-loop pollination run on the simulated UR5 (Table II).
+4. refinement + Commander: a closed-loop pollination run on the simulated UR5 fed by P(I, D)
+   (Table II).
 
 Re-running resumes: plants of the same seed and finished datasets are reused.
 """
@@ -87,10 +88,12 @@ def run_demo(out: Path, views: int = 24, seed: int = 0, console: Console | None 
     if pollinate:
         console.print("[bold][4/4] refinement + Commander: pollination on the simulated UR5 (Table II)[/bold]")
         from .commander import pollinate_runs
+        from .commander.estimator_source import EstimatorSource
         from .commander.table import format_table
 
+        # the real P(I, D) in the loop: PoseNet + depth uplift on the exact teacher's masks
         doc = pollinate_runs(out / "plant", robot="ur5", runs=1, searches=("nbv",), seed=seed, out=out / "pollinate",
-                             max_frames=pollinate_frames,
+                             max_frames=pollinate_frames, estimator=EstimatorSource(detector="exact"),
                              progress=lambda s: console.print("    " + s, markup=False, highlight=False))
         console.print(format_table(doc["results"]))
         console.print(f"    measurements: {doc['measurement_source']}; run log: "

@@ -87,7 +87,7 @@ class EstimatorSource:
                                    cov_position_world=np.asarray(m.position_cov_world, float),
                                    rot_sigma_rad=float(np.deg2rad(m.rot_sigma_deg)), depth_valid=bool(m.depth_valid),
                                    score=float(m.score), center_px=np.asarray(m.center_px, float),
-                                   camera_position_world=cam_pos))
+                                   camera_position_world=cam_pos, area_px=float(np.count_nonzero(m.mask))))
         return out
 
     def __call__(self, rgb, depth, K, world_from_camera) -> list[Measurement]:

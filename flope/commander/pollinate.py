@@ -50,7 +50,7 @@ def run_once(scene: Scene, robot: str, search: str, seed: int, world_cfg: WorldC
 
 
 def pollinate_runs(scene_path: Path, robot: str = "ur5", runs: int = 5, searches=("nbv", "random"), seed: int = 0,
-                   out: Path | None = None, width: int = 320, height: int = 180, max_frames: int = 250,
+                   out: Path | None = None, width: int = 640, height: int = 360, max_frames: int = 250,
                    time_budget_s: float = 600.0, faults: bool = True, displacement: bool = True,
                    sway_m: float = 0.0015, progress: Callable[[str], None] | None = None,
                    estimator: Callable | None = None) -> dict:

@@ -70,6 +70,13 @@ class CommanderConfig:
     # measurement is fused into it (falls back to the measurement when it went to another
     # track); "measurement" = the raw live measurement
     servo_live: str = "track"
+    # at the first servo frame the target must show at least this share of the disc a flower
+    # of ``flower_radius_m`` would cover at the live distance; less means a leaf hides it from
+    # the approach side (its estimate is then biased by cm, and the tip would hit the leaf):
+    # the arm gives that flower up instead of rubbing a leaf. 0 disables the check.
+    min_visible_fraction: float = 0.3
+    flower_radius_m: float = 0.0149
+    check_front: bool = True
     press_m: float = 0.001
     approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
     max_attempts_per_track: int = 1
@@ -103,6 +110,7 @@ class _ArmCtx:
     unreachable: set = field(default_factory=set)
     pending_q: np.ndarray | None = None
     no_view: int = 0
+    vis_checked: bool = False
 
 
 def approach_directions(facing: np.ndarray, tilts_deg) -> list[np.ndarray]:
@@ -311,6 +319,7 @@ class Commander:
         tr = self.map.tracks[c.target]
         c.live = tr.position_world
         c.steps = c.lost = 0
+        c.vis_checked = False
         c.sm.on("reached", c.clock)
 
     def _step_servo(self, c: _ArmCtx) -> None:
@@ -322,7 +331,7 @@ class Commander:
         cam_from_world = np.linalg.inv(T)
         z_live = float((cam_from_world[:3, :3] @ c.live + cam_from_world[:3, 3])[2])
         Kinv = np.linalg.inv(frame.K)
-        best, best_d, best_tid = None, self.cfg.servo_gate_m, None
+        best, best_d, best_tid, best_area, best_m = None, self.cfg.servo_gate_m, None, float("nan"), None
         for m, tid in pairs:
             if bool(m.depth_valid):
                 p = np.asarray(m.position_world, float)
@@ -331,13 +340,33 @@ class Commander:
                 p = T[:3, :3] @ (z_live * (Kinv @ np.array([uv[0], uv[1], 1.0]))) + T[:3, 3]
             dd = float(np.linalg.norm(p - c.live))
             if dd < best_d:
-                best, best_d, best_tid = p, dd, tid
+                best, best_d, best_tid, best_m = p, dd, tid, m
+                best_area = float(getattr(m, "area_px", float("nan")))
         c.steps += 1
         if self.debug:
             near = [float(np.linalg.norm(np.asarray(m.position_world) - c.live)) for m, _ in pairs]
             self.events.append({"t": c.clock, "arm": c.arm.name, "debug": "servo", "n": len(pairs),
                                 "nearest_mm": (min(near) * 1000) if near else None, "standoff": c.standoff,
                                 "dropped_depth": frame.dropped_depth})
+        if best is not None and not c.vis_checked and self.cfg.min_visible_fraction > 0 and np.isfinite(best_area) \
+                and z_live > 0:
+            c.vis_checked = True
+            expected = np.pi * (frame.K[0, 0] * self.cfg.flower_radius_m / z_live) ** 2
+            if best_area < self.cfg.min_visible_fraction * expected:
+                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "target occluded from the approach",
+                                    "track": c.target, "visible_fraction": round(float(best_area / expected), 3)})
+                c.unreachable.add(c.target)
+                c.sm.on("unreachable", c.clock)
+                return
+            # the camera should now see the flower's front; a close live view of its back means
+            # the track's facing is flipped and the tip would come from behind
+            to_cam = T[:3, 3] - best
+            face = np.asarray(best_m.R_world_flower, float)[:, 2]
+            if self.cfg.check_front and float(face @ to_cam) < -0.3 * float(np.linalg.norm(to_cam)):
+                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "target seen from behind", "track": c.target})
+                c.unreachable.add(c.target)
+                c.sm.on("unreachable", c.clock)
+                return
         if best is None:
             c.lost += 1
             if c.lost > self.cfg.servo_max_lost or c.steps > self.cfg.servo_max_steps:
@@ -391,6 +420,8 @@ class Commander:
                               "majority_truth": tr.majority_truth(), "success": bool(ok),
                               "tip_error_mm": float(dists[k] * 1000), "angle_error_deg": ang,
                               "servo_steps": c.steps, "tip_to_majority_mm": err_mt,
+                              # perception vs control: the live estimate steered to, against the true centre
+                              "live_err_mm": float(np.linalg.norm(P[k] - c.live) * 1000) if c.live is not None else float("nan"),
                               "track_err_mm": float(np.linalg.norm(truth[mt][0] - tr.position_world) * 1000) if mt in truth else float("nan")})
         self.map.mark_pollinated(c.target)
         c.clock += c.arm.timing.rub_s

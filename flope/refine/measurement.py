@@ -55,6 +55,7 @@ class Measurement:
     score: float = 1.0
     center_px: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
     camera_position_world: np.ndarray | None = None
+    area_px: float = float("nan")    # visible pixels of the flower's mask (NaN: unknown)
     sim_truth_id: int = -1
 
     @property

@@ -179,7 +179,8 @@ class OracleNoisyEstimator:
             out.append(Measurement(position_world=p_w, R_world_flower=R_meas, cov_position_world=cov_w,
                                    rot_sigma_rad=sigma_rep, depth_valid=depth_valid,
                                    score=float(np.clip(0.55 + 0.4 * min(1.0, cnt / (4 * min_px)) + rng.normal(0, 0.03), 0, 1)),
-                                   center_px=uv_n, camera_position_world=cam_pos.copy(), sim_truth_id=int(fid)))
+                                   center_px=uv_n, camera_position_world=cam_pos.copy(), area_px=float(cnt),
+                                   sim_truth_id=int(fid)))
         if rng.random() < cfg.p_false_positive:
             fp = self._false_positive(flower_id_map, depth_measured, camera, T, Kinv, rng)
             if fp is not None:
