@@ -3,12 +3,14 @@
 
 Measurements come from the SIMULATION source ``OracleNoisyEstimator`` (ground truth + the
 D405 depth model + modelled detection/orientation noise, ~27° mean single-shot facing error),
-not the real estimator P(I, D); its figures say what the filters and the map do with such a
-stream. Views: ``flope.views.sample_view_poses`` on the embedded plant, rendered at
+or with ``--source estimator`` from the real estimator P(I, D) (committed PoseNet + depth
+uplift on exact-teacher masks; measurements labelled with the flower their mask shows, for
+scoring only). Views: ``flope.views.sample_view_poses`` on the embedded plant, rendered at
 ``--width``×``--height``.
 
     .venv/bin/python benchmarks/bench_refine.py --views 60 --out out/bench_refine.json
     .venv/bin/python benchmarks/bench_refine.py --quick
+    .venv/bin/python benchmarks/bench_refine.py --source estimator --views 80 --width 640 --height 360
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from flope.commander.estimator_source import EstimatorSource  # noqa: E402
 from flope.geometry.rotations import facing_angle_deg  # noqa: E402
 from flope.io_utils import write_json_atomic  # noqa: E402
 from flope.refine import FlowerMap, MapConfig, OracleNoisyEstimator  # noqa: E402
@@ -31,16 +34,16 @@ from flope.robots.world import SimWorld, WorldConfig  # noqa: E402
 from flope.views import ViewSamplerConfig, sample_view_poses  # noqa: E402
 
 
-def render_streams(scene, n_views: int, seed: int, width: int, height: int):
+def render_streams(scene, n_views: int, seed: int, width: int, height: int, source: str = "oracle"):
     """Per view: (world_from_camera, frame depth, measurements)."""
     world = SimWorld(scene, WorldConfig(width=width, height=height, sway_amp_m=0.0, displacement=False), seed=seed)
-    est = OracleNoisyEstimator(seed=seed)
+    est = OracleNoisyEstimator(seed=seed) if source == "oracle" else EstimatorSource(detector="exact")
     poses = sample_view_poses(scene, n_views, seed, ViewSamplerConfig(min_dist_m=0.12, max_dist_m=0.45))
     truth = world.truth(0.0)
     frames = []
     for i, T in enumerate(poses):
         fr = world.capture(T, float(i))
-        ms = est.measure(fr.flower_id, fr.depth, fr.camera, T, truth)
+        ms = est.measure(fr.flower_id, fr.depth, fr.camera, T, truth) if source == "oracle" else est.measure_frame(fr)
         frames.append((T, fr.depth, ms))
     return world, truth, frames
 
@@ -141,6 +144,8 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=180)
     ap.add_argument("--plant-seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="20 views, one seed")
+    ap.add_argument("--source", choices=["oracle", "estimator"], default="oracle",
+                    help="measurements: the simulation source, or the real P(I,D) (PoseNet + depth on exact-teacher masks)")
     ap.add_argument("--out", type=Path, default=Path("out/bench_refine.json"))
     a = ap.parse_args(argv)
     if a.quick:
@@ -150,12 +155,13 @@ def main(argv=None) -> int:
     scene = make_default_plant(a.plant_seed)
     kinds = ["sphere", "r9", "r9-raw"]
     checkpoints = [1, 3, 5, 10, 20, 40]
-    res = {"source": "OracleNoisyEstimator (simulation: truth + modelled noise), not P(I,D)",
+    res = {"source": ("OracleNoisyEstimator (simulation: truth + modelled noise), not P(I,D)" if a.source == "oracle"
+                      else "P(I,D): committed PoseNet + depth uplift on exact-teacher masks"),
            "views": a.views, "seeds": a.seeds, "image": [a.width, a.height], "paper_table_I": PAPER_TABLE_I,
            "per_seed": []}
     t0 = time.perf_counter()
     for seed in a.seeds:
-        world, truth, frames = render_streams(scene, a.views, seed, a.width, a.height)
+        world, truth, frames = render_streams(scene, a.views, seed, a.width, a.height, a.source)
         r = {"seed": seed, "single_shot": single_shot(frames, truth),
              "filters": per_flower_filters(frames, truth, kinds, checkpoints),
              "map": {k: map_run(frames, truth, k, world) for k in kinds}}
@@ -185,7 +191,7 @@ def main(argv=None) -> int:
     for k in ("teacher", "student", "flope"):
         p = PAPER_TABLE_I[k]
         print(f"{'paper ' + k:28}{p['trans_cm']:>12.2f}{p['rot_deg']:>12.2f}{p['success']:>13.2f}")
-    print(f"{'ours single-shot (sim)':28}{mean_over(lambda r: r['single_shot']['trans_cm']):>12.2f}"
+    print(f"{'ours single-shot (' + ('sim' if a.source == 'oracle' else 'P(I,D)') + ')':28}{mean_over(lambda r: r['single_shot']['trans_cm']):>12.2f}"
           f"{mean_over(lambda r: r['single_shot']['rot_deg']):>12.2f}{mean_over(lambda r: r['single_shot']['success']):>13.2f}")
     for k in kinds:
         print(f"{'ours FloPE map, ' + k:28}{mean_over(lambda r: r['map'][k]['trans_cm']):>12.2f}"
