@@ -151,9 +151,36 @@ def test_onnx_and_torch_agree(trained, synthetic_dataset, tmp_path):
         cost = np.abs(da.boxes[:, None, :] - db.boxes[None, :, :]).sum(2) + 100 * np.abs(da.scores[:, None] - db.scores[None, :])
         pairs = hungarian(cost, max_cost=0.2)
         assert (0, 0) in pairs or cost[0, 0] < 0.2
-        assert len(pairs) >= 0.7 * len(da)
+        # without NMS (iou=1: nothing suppressed) the score-ordered sets agree one to one
+        a.iou = b.iou = 1.0
+        a.max_det = b.max_det = 1000
+        da, db = a.detect(v.rgb), b.detect(v.rgb)
+        assert len(da) > 0 and abs(len(da) - len(db)) <= 2
+
+        cost = np.abs(da.boxes[:, None, :] - db.boxes[None, :, :]).sum(2) + 100 * np.abs(da.scores[:, None] - db.scores[None, :])
+        pairs = hungarian(cost, max_cost=0.2)
+        assert len(pairs) >= min(len(da), len(db)) - 2
         for i, j in pairs:
             assert (da.masks[i] == db.masks[j]).mean() > 0.999
+
+
+def test_tuned_threshold_is_stored_and_used(trained, synthetic_dataset, tmp_path):
+    import shutil
+
+    from flope.detect.evaluate import set_checkpoint_conf, tune_confidence
+
+    ckpt = tmp_path / "student.pt"
+    shutil.copyfile(trained, ckpt)
+    det = FlowerDetector(ckpt, backend="torch", imgsz=96)
+    assert det.conf == 0.25  # nothing stored yet
+    t = tune_confidence(synthetic_dataset, det, confs=(0.0005, 0.01, 0.2))
+    assert t["best_conf"] in (0.0005, 0.01, 0.2) and set(t["by_conf"]) == {0.0005, 0.01, 0.2}
+    f1 = {c: r["f1"] for c, r in t["by_conf"].items()}
+    assert f1[t["best_conf"]] == max(f1.values())
+    set_checkpoint_conf(ckpt, t["best_conf"], "test")
+    assert FlowerDetector(ckpt, backend="torch", imgsz=96).conf == t["best_conf"]
+    assert FlowerDetector(ckpt, backend="torch", imgsz=96, conf=0.5).conf == 0.5  # explicit wins
+    assert load_checkpoint(ckpt)["meta"]["conf_chosen_by"] == "test"
 
 
 def test_zero_detections(trained):

@@ -81,14 +81,15 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
                   weights: Optional[Path] = typer.Option(None, help="Student checkpoint (default: the committed student)."),
                   backend: str = typer.Option("onnx", help="torch | onnx | openvino"),
                   imgsz: Optional[int] = typer.Option(None, help="Student input long side (default: training imgsz)."),
-                  conf: float = typer.Option(0.25), teacher: List[str] = typer.Option(["exact"], help="Teacher(s) to evaluate beside the student: exact, grounded-sam or a labels folder. The first is the DICE reference."),
+                  conf: Optional[float] = typer.Option(None, help="Score threshold (default: the checkpoint's, else 0.25)."), teacher: List[str] = typer.Option(["exact"], help="Teacher(s) to evaluate beside the student: exact, grounded-sam or a labels folder. The first is the DICE reference."),
                   dino: Optional[str] = typer.Option(None), sam: Optional[str] = typer.Option(None),
                   min_visib: float = typer.Option(0.3, help="True flowers: visib_fract at least this..."),
                   min_px: int = typer.Option(30, help="...and at least this many visible pixels (centre inside the image)."),
                   success_px: float = typer.Option(20.0), max_views: Optional[int] = typer.Option(None),
                   centers: bool = typer.Option(False, "--centers", help="Also compare the 2D-centre methods on the exact masks."),
                   device: Optional[str] = typer.Option(None), threads: Optional[int] = typer.Option(None),
-                  json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here.")) -> None:
+                  json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
+                  tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's score threshold by detection F1 on DATASET (a validation render of the TRAINING plant) and store it in the checkpoint.")) -> None:
     """Teacher(s) and student side by side on a held-out dataset: table + JSON."""
     from ..io_utils import write_text_atomic
     from .detector import FlowerDetector
@@ -96,6 +97,17 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
 
     try:
         det = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads)
+        if tune_conf:
+            from .evaluate import set_checkpoint_conf, tune_confidence
+
+            rule = VisibilityRule(min_visib_fract=min_visib, min_px=min_px)
+            t = tune_confidence(dataset, det, rule=rule, success_px=success_px, max_views=max_views)
+            for c, r in t["by_conf"].items():
+                print(f"conf {c:.2f}: success {r['success_rate']:.1%}  precision {r['precision']:.1%}  F1 {r['f1']:.3f}  "
+                      f"error {r['detection_error_px']:.2f} px")
+            set_checkpoint_conf(det.weights, t["best_conf"], f"flope eval detector {dataset} --tune-conf (F1 over {t['views']} views)")
+            console.print(f"best conf {t['best_conf']:.2f}: stored in {det.weights}")
+            return
         models = {}
         for t in teacher:
             tt = _teacher(t, dino, sam, "white flower", 0.3, 0.3, device)

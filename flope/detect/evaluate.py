@@ -276,3 +276,47 @@ def detector_fn(detector) -> Callable:
 
 def dumps(report: dict) -> str:
     return json.dumps(report, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
+
+
+def tune_confidence(dataset, detector, confs=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5), rule: VisibilityRule = VisibilityRule(),
+                    success_px: float = 20.0, max_views: int | None = None) -> dict:
+    """The student's score threshold by detection F1 (success rate × precision) on ``dataset``
+    (use a validation render of the *training* plant, never the held-out test plant). The
+    detector runs once per view at the lowest threshold; each threshold filters those
+    detections. Returns ``{"best_conf", "by_conf": {conf: {success_rate, precision, f1}}}``."""
+    confs = sorted(float(c) for c in confs)
+    old = detector.conf
+    detector.conf = confs[0]
+    cache: dict = {}
+
+    def raw(v):
+        if v.im_id not in cache:
+            cache[v.im_id] = detector.detect(v.rgb)
+        return cache[v.im_id]
+
+    models = {f"{c:.3f}": (lambda v, c=c: raw(v).select(np.flatnonzero(np.asarray(raw(v).scores) > c))) for c in confs}
+    try:
+        rep = evaluate_detectors(dataset, models, rule=rule, success_px=success_px, max_views=max_views)
+    finally:
+        detector.conf = old
+    by = {}
+    for c in confs:
+        m = rep["models"][f"{c:.3f}"]
+        s, p = float(m["success_rate"]), float(m["precision"]) if np.isfinite(m["precision"]) else 0.0
+        by[c] = {"success_rate": s, "precision": p, "f1": 2 * s * p / (s + p) if s + p > 0 else 0.0,
+                 "detection_error_px": m["detection_error_px"]}
+    best = max(confs, key=lambda c: by[c]["f1"])
+    return {"best_conf": best, "by_conf": by, "dataset": rep["dataset"], "views": rep["views"]}
+
+
+def set_checkpoint_conf(path, conf: float, how: str) -> None:
+    """Store the score threshold ``conf`` (and how it was chosen) in a flope detector checkpoint's meta."""
+    import torch
+
+    from ..io_utils import atomic_path
+
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt["meta"]["conf"] = float(conf)
+    ckpt["meta"]["conf_chosen_by"] = str(how)
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save(ckpt, tmp)
