@@ -143,6 +143,7 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=180)
     ap.add_argument("--plant-seed", type=int, default=0)
+    ap.add_argument("--held-out", action="store_true", help="make_held_out_plant(--plant-seed) (the test plant) instead of the default plant")
     ap.add_argument("--quick", action="store_true", help="20 views, one seed")
     ap.add_argument("--source", choices=["oracle", "estimator"], default="oracle",
                     help="measurements: the simulation source, or the real P(I,D) (PoseNet + depth on exact-teacher masks)")
@@ -150,13 +151,14 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.quick:
         a.views, a.seeds = 20, [0]
-    from flope.plant import make_default_plant
+    from flope.plant import make_default_plant, make_held_out_plant
 
-    scene = make_default_plant(a.plant_seed)
+    scene = (make_held_out_plant if a.held_out else make_default_plant)(a.plant_seed)
     kinds = ["sphere", "r9", "r9-raw"]
     checkpoints = [1, 3, 5, 10, 20, 40]
     res = {"source": ("OracleNoisyEstimator (simulation: truth + modelled noise), not P(I,D)" if a.source == "oracle"
                       else "P(I,D): committed PoseNet + depth uplift on exact-teacher masks"),
+           "plant": f"{'make_held_out_plant' if a.held_out else 'make_default_plant'}({a.plant_seed})",
            "views": a.views, "seeds": a.seeds, "image": [a.width, a.height], "paper_table_I": PAPER_TABLE_I,
            "per_seed": []}
     t0 = time.perf_counter()
