@@ -66,6 +66,10 @@ def test_metrics_on_known_errors(synthetic_dataset):
     assert s["detection_error_px_matched_median"] == pytest.approx(10.0 + e["detection_error_px_matched_median"], abs=1.5)
     assert 0.3 < s["dice_vs_reference"] < 1.0 and s["dice_pairs"] > 0
     assert n["success_rate"] == 0 and n["detections"] == 0 and n["mask_mAP50"] == 0
+    # success by visible size: the bins partition the true flowers
+    for m in (e, n):
+        assert sum(b["n"] for b in m["success_by_size"].values()) == m["true_flowers"]
+    assert all(b["success_rate"] == 0 for b in n["success_by_size"].values() if b["n"])
     # a success radius below the shift: nothing succeeds
     rep2 = evaluate_detectors(ds, {"shifted": lambda v: _shifted(exact.label(v), 2)}, success_px=5.0,
                               rule=VisibilityRule(min_visib_fract=0.9))

@@ -95,6 +95,7 @@ class _Acc:
         self.ap = {round(t, 2): ([], []) for t in np.arange(0.5, 0.96, 0.05)}
         self.dice_ref, self.dice_truth = [], []
         self.seconds = []
+        self.sized = []  # (visible px at 1280x720, success) per true flower
 
 
 def evaluate_view(det: Detections, view, rule: VisibilityRule, acc: _Acc, success_px: float, match_px: float,
@@ -109,10 +110,12 @@ def evaluate_view(det: Detections, view, rule: VisibilityRule, acc: _Acc, succes
     D = _scaled_dist(centers, det.centers, sx, sy)
     pairs = hungarian(D, max_cost=match_px) if D.size else []
     det_state = np.zeros(len(det), np.int8)  # 0 unmatched, 1 TP, 2 neutral, 3 FP
+    hit = np.zeros(len(gts), bool)
     for gi, di in pairs:
         d = D[gi, di]
         if true[gi]:
             acc.err_matched.append(d)
+            hit[gi] = d <= success_px
             if d <= success_px:
                 acc.success += 1
                 acc.err_success.append(d)
@@ -121,6 +124,8 @@ def evaluate_view(det: Detections, view, rule: VisibilityRule, acc: _Acc, succes
                 det_state[di] = 3
         else:
             det_state[di] = 2
+    for gi in np.flatnonzero(true):
+        acc.sized.append((float(gts[gi].px_count_visib) * sx * sy, bool(hit[gi])))
     gt_masks = np.stack([view.flower_id_map == g.flower_id for g in gts]) if gts else np.zeros((0, h, w), bool)
     inter, area_gt, area_det = mask_intersections(gt_masks, det.masks)
     for di in np.flatnonzero(det_state == 0):  # unmatched: neutral when it lies mostly on an ignored flower
@@ -181,7 +186,23 @@ def summarize(acc: _Acc, name: str, rule: VisibilityRule, success_px: float, mat
         "dice_vs_reference": _mean(acc.dice_ref) if ref_name else None, "dice_reference": ref_name,
         "dice_pairs": len(acc.dice_ref), "dice_vs_truth": _mean(acc.dice_truth),
         "ms_per_view": 1e3 * _mean(acc.seconds),
+        "success_by_size": _by_size(acc.sized),
     }
+
+
+SIZE_BINS_PX = (30, 300, 1500, float("inf"))  # visible flower pixels at 1280x720: ~6-20, 20-44, >= 44 px across
+
+
+def _by_size(sized) -> dict:
+    """Success rate per visible-size bin of the true flowers (pixels at 1280x720)."""
+    out = {}
+    a = np.array([s[0] for s in sized], float)
+    ok = np.array([s[1] for s in sized], bool)
+    for lo, hi in zip(SIZE_BINS_PX[:-1], SIZE_BINS_PX[1:]):
+        sel = (a >= lo) & (a < hi)
+        key = f"{int(lo)}-{int(hi)}px" if np.isfinite(hi) else f">={int(lo)}px"
+        out[key] = {"n": int(sel.sum()), "success_rate": float(ok[sel].mean()) if sel.any() else float("nan")}
+    return out
 
 
 def evaluate_detectors(dataset, models: dict[str, Callable], reference: str | None = None,
@@ -220,6 +241,7 @@ ROWS = [("detection error (px, successes)", "detection_error_px", "{:.2f}"),
         ("mask mAP50", "mask_mAP50", "{:.3f}"), ("mask mAP50-95", "mask_mAP50_95", "{:.3f}"),
         ("DICE vs reference", "dice_vs_reference", "{:.3f}"), ("DICE vs truth", "dice_vs_truth", "{:.3f}"),
         ("true flowers / detections", None, None), ("ms per view", "ms_per_view", "{:.1f}")]
+SIZE_ROWS = [(f"  success, flowers of {k} visible", k) for k in ("30-300px", "300-1500px", ">=1500px")]
 
 
 def format_report(report: dict) -> str:
@@ -241,6 +263,12 @@ def format_report(report: dict) -> str:
             for m in ms:
                 v = m.get(key)
                 cells.append("-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v))
+        lines.append(label.ljust(w0) + "".join(c.rjust(cw) for c in cells))
+    for label, k in SIZE_ROWS:
+        cells = []
+        for m in ms:
+            b = (m.get("success_by_size") or {}).get(k)
+            cells.append("-" if not b or not b["n"] else f"{b['success_rate']:.1%} ({b['n']})")
         lines.append(label.ljust(w0) + "".join(c.rjust(cw) for c in cells))
     return "\n".join(lines)
 
