@@ -53,6 +53,9 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
                    close_mosaic: int = typer.Option(10, help="Final epochs without mosaic augmentation."),
                    nbs: Optional[int] = typer.Option(None, help="Ultralytics nominal batch size (gradient accumulation to nbs); default: --batch, one optimizer step per batch."),
                    cache: bool = typer.Option(False, "--cache", help="Keep the resized training images in RAM (Ultralytics cache=ram)."),
+                   optimizer: Optional[str] = typer.Option(None, help="Ultralytics optimizer (SGD, AdamW, ...); default 'auto', which picks its own learning rate."),
+                   lr0: Optional[float] = typer.Option(None, help="Initial learning rate (needs --optimizer; e.g. a lower one to fine-tune from --pretrained)."),
+                   warmup_epochs: Optional[float] = typer.Option(None, help="Ultralytics warm-up epochs (default 3)."),
                    commit: bool = typer.Option(False, "--commit", help="Also copy detector.pt to the committed student path."),
                    overwrite: bool = typer.Option(False, help="Replace an existing OUT/detector.pt.")) -> None:
     """Distil a teacher's labels into a YOLO11n-seg student (Ultralytics, offline)."""
@@ -66,7 +69,9 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
         p = train(dataset, out, teacher=teacher, val_dataset=val, epochs=epochs, imgsz=imgsz, batch=batch, model=model,
                   pretrained=pretrained, device=device, workers=workers, seed=seed, val_fraction=val_fraction,
                   overwrite=overwrite, command=cmd, close_mosaic=close_mosaic, nbs=nbs,
-                  **({"time": hours} if hours else {}), **({"cache": "ram"} if cache else {}))
+                  **({"time": hours} if hours else {}), **({"cache": "ram"} if cache else {}),
+                  **({"optimizer": optimizer} if optimizer else {}), **({"lr0": lr0} if lr0 is not None else {}),
+                  **({"warmup_epochs": warmup_epochs} if warmup_epochs is not None else {}))
     except FlopeError as e:
         _fail(e)
     console.print(f"wrote {p}")
