@@ -87,3 +87,17 @@ def test_short_training_run_and_backends(toy_dataset, tmp_path):
     assert np.allclose(np.linalg.det(R1), 1.0, atol=1e-6)
     assert np.allclose(R1[..., 2], R2[..., 2], atol=1e-3) and np.allclose(c1, c2, atol=1e-4)
     assert o_t.predict(np.zeros((0, 48, 48, 3), np.uint8))[0].shape == (0, 3, 3)
+
+
+def test_mask_warp_bends_but_keeps_the_flower():
+    import cv2
+
+    from flope.pose.data import warp_mask_smooth
+
+    m = np.zeros((64, 64), bool)
+    cv2.circle(m.view(np.uint8), (32, 32), 20, 1, -1)
+    rng = np.random.default_rng(0)
+    for amp, lo, hi in ((2.0, 0.95, 0.999), (8.0, 0.75, 0.97)):
+        d = [2 * (m & w).sum() / (m.sum() + w.sum()) for w in (warp_mask_smooth(m, rng, amp) for _ in range(20))]
+        assert lo < np.mean(d) < hi, (amp, np.mean(d))
+    assert (warp_mask_smooth(m, rng, 0.0) == m).all()

@@ -28,8 +28,12 @@ def train_pose(dataset: Path = typer.Argument(..., help="Training BOP dataset (f
                max_minutes: Optional[float] = typer.Option(None, help="Stop after this much training time."),
                cache: Optional[Path] = typer.Option(Path("runs/pose_cache"), help="Crop-bank cache folder."),
                pretrained: Optional[Path] = typer.Option(None, help="torchvision ResNet-18 ImageNet weights (.pth), width 64 only."),
-               device: Optional[str] = typer.Option(None, help="torch device (default: CUDA when available, else CPU).")) -> None:
+               device: Optional[str] = typer.Option(None, help="torch device (default: CUDA when available, else CPU)."),
+               mask_jitter_px: int = typer.Option(2, help="Random erode / dilate of the crop mask, ± crop pixels."),
+               mask_warp_prob: float = typer.Option(0.0, help="Share of crops whose mask is bent by a smooth random field (student-like masks)."),
+               mask_warp_px: float = typer.Option(0.0, help="Amplitude of that field (crop pixels).")) -> None:
     """Train PoseNet (orientation + 2D-centre refinement) on rectified flower crops."""
+    from .data import AugmentConfig
     from .model import PoseNetConfig
     from .train import TrainConfig, train_posenet
 
@@ -37,11 +41,13 @@ def train_pose(dataset: Path = typer.Argument(..., help="Training BOP dataset (f
                                           crop_margin=crop_margin),
                       epochs=epochs, batch_size=batch_size, lr=lr, center_weight=center_weight,
                       min_visib_fract=min_visib_fract, min_pixels=min_pixels, seed=seed, threads=threads,
-                      max_minutes=max_minutes, pretrained_path=str(pretrained) if pretrained else None)
+                      max_minutes=max_minutes, pretrained_path=str(pretrained) if pretrained else None,
+                      aug=AugmentConfig(mask_jitter_px=mask_jitter_px, mask_warp_prob=mask_warp_prob, mask_warp_px=mask_warp_px))
     opts = {"--out": out, "--val-dataset": val_dataset, "--representation": representation, "--width": width,
             "--crop-size": crop_size, "--crop-margin": crop_margin, "--epochs": epochs, "--batch-size": batch_size,
             "--lr": lr, "--center-weight": center_weight, "--min-visib-fract": min_visib_fract,
-            "--min-pixels": min_pixels, "--seed": seed, "--max-minutes": max_minutes, "--pretrained": pretrained}
+            "--min-pixels": min_pixels, "--seed": seed, "--max-minutes": max_minutes, "--pretrained": pretrained,
+            "--mask-jitter-px": mask_jitter_px, "--mask-warp-prob": mask_warp_prob or None, "--mask-warp-px": mask_warp_px or None}
     cmd = "flope train pose " + shlex.quote(str(dataset)) + "".join(
         f" {k} {shlex.quote(str(v))}" for k, v in opts.items() if v is not None)
     try:

@@ -132,10 +132,14 @@ class AugmentConfig:
     noise_std: float = 0.03        # max Gaussian noise std (of [0, 1])
     mask_jitter_px: int = 2        # random erode / dilate of the mask (crop pixels), ±
     jpeg_prob: float = 0.0
+    # a student detector's mask is blobby, not just eroded: with this probability the mask is
+    # bent by a smooth random displacement field of up to ``mask_warp_px`` crop pixels
+    mask_warp_prob: float = 0.0
+    mask_warp_px: float = 0.0
 
     @classmethod
     def none(cls) -> "AugmentConfig":
-        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0.0)
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0)
 
 
 def render_sample(bank: CropBank, i: int, size: int, margin: float, rng: np.random.Generator | None,
@@ -173,9 +177,25 @@ def render_sample(bank: CropBank, i: int, size: int, margin: float, rng: np.rand
                 ker = np.ones((2 * abs(k) + 1,) * 2, np.uint8)
                 mu = mk.astype(np.uint8)
                 mk = (cv2.dilate(mu, ker) if k > 0 else cv2.erode(mu, ker)) > 0
+        if aug.mask_warp_prob > 0 and rng.random() < aug.mask_warp_prob:
+            mk = warp_mask_smooth(mk, rng, aug.mask_warp_px)
         img = photometric(img, rng, aug)
     img = img * mk[..., None]
     return img.astype(np.uint8), R, off
+
+
+def warp_mask_smooth(mask: np.ndarray, rng: np.random.Generator, amp_px: float, grid: int = 4) -> np.ndarray:
+    """``mask`` (S, S) bool moved by a smooth random displacement field (a ``grid``×``grid``
+    lattice of offsets up to ``amp_px``, bicubically upsampled): bulges and bites like a
+    low-resolution instance mask's."""
+    s = mask.shape[0]
+    d = rng.uniform(-amp_px, amp_px, (2, grid, grid)).astype(np.float32)
+    dx = cv2.resize(d[0], (s, s), interpolation=cv2.INTER_CUBIC)
+    dy = cv2.resize(d[1], (s, s), interpolation=cv2.INTER_CUBIC)
+    yy, xx = np.mgrid[0:s, 0:s].astype(np.float32)
+    out = cv2.remap(mask.astype(np.uint8) * np.uint8(255), xx + dx, yy + dy, cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out > 127
 
 
 def photometric(img: np.ndarray, rng: np.random.Generator, aug: AugmentConfig) -> np.ndarray:
