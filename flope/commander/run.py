@@ -162,6 +162,7 @@ class Commander:
         self.log = log
         self.debug = False
         self.lost_count: dict[int, int] = {}
+        self.servo_fails: dict[tuple[str, int], int] = {}
         self._n_confirmed_last = (0, 0, 0)
 
     # ----------------------------------------------------------------- measuring
@@ -392,6 +393,11 @@ class Commander:
         q = c.arm.solve_tip(goal, c.approach_dir, q0=c.arm.q, max_candidates=1, keep_twist=True)
         if q is None:
             self.events.append({"t": c.clock, "arm": c.arm.name, "event": "servo goal unreachable", "track": c.target})
+            # twice for the same flower: this arm gives it up (else search -> approach -> servo
+            # would replan the same hopeless approach for ever)
+            self.servo_fails[(c.arm.name, c.target)] = self.servo_fails.get((c.arm.name, c.target), 0) + 1
+            if self.servo_fails[(c.arm.name, c.target)] >= 2:
+                c.unreachable.add(c.target)
             c.sm.on("unreachable", c.clock)
             return
         self._move(c, q, target=c.target)
