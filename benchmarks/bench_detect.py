@@ -46,7 +46,7 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--eval-views", type=int, default=None, help="views used for accuracy (default: all)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--conf", type=float, default=0.25)
+    ap.add_argument("--conf", type=float, default=None, help="score threshold (default: the checkpoint's)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
 
