@@ -68,7 +68,7 @@ def test_arm_failure_mid_run_the_others_go_on_and_log_opens(plant, tmp_path):
 def test_closed_loop_on_the_real_estimator(plant):
     """The Commander fed by P(I, D) itself (committed PoseNet, depth uplift, uncertainty) on
     exact-teacher masks, not by the simulation source."""
-    from flope.commander.estimator_source import EstimatorSource
+    from flope.commander import EstimatorSource
 
     world = SimWorld(plant, WorldConfig(width=320, height=180, displacement=False), seed=0)
     arms = make_robot("ur5")

@@ -1,17 +1,20 @@
 """The Commander: SEARCH ↔ POLLINATE (approach, visual servoing, rub) in simulation, Table II.
 
-    from flope.commander import Commander, CommanderConfig, pollinate_runs
+    from flope.commander import Commander, CommanderConfig, EstimatorSource, pollinate_runs
 """
 
 from .run import Commander, CommanderConfig, FaultConfig, SuccessCriteria, reachable_flowers
 from .states import ArmStateMachine, IllegalTransition, State
 
 __all__ = ["Commander", "CommanderConfig", "FaultConfig", "SuccessCriteria", "reachable_flowers",
-           "ArmStateMachine", "IllegalTransition", "State", "pollinate_runs"]
+           "ArmStateMachine", "IllegalTransition", "State", "pollinate_runs", "EstimatorSource"]
 
 
 def __getattr__(name):
     if name == "pollinate_runs":
         from .pollinate import pollinate_runs
         return pollinate_runs
+    if name == "EstimatorSource":  # lazy: it loads the estimator's ONNX / torch stack
+        from .estimator_source import EstimatorSource
+        return EstimatorSource
     raise AttributeError(name)
