@@ -37,13 +37,17 @@ from flope.views import ViewSamplerConfig, sample_view_poses  # noqa: E402
 def render_streams(scene, n_views: int, seed: int, width: int, height: int, source: str = "oracle"):
     """Per view: (world_from_camera, frame depth, measurements)."""
     world = SimWorld(scene, WorldConfig(width=width, height=height, sway_amp_m=0.0, displacement=False), seed=seed)
-    est = OracleNoisyEstimator(seed=seed) if source == "oracle" else EstimatorSource(detector="exact")
-    poses = sample_view_poses(scene, n_views, seed, ViewSamplerConfig(min_dist_m=0.12, max_dist_m=0.45))
     truth = world.truth(0.0)
+    if source == "oracle":
+        oracle = OracleNoisyEstimator(seed=seed)
+        measure = lambda fr: oracle.measure(fr.flower_id, fr.depth, fr.camera, fr.world_from_camera, truth)  # noqa: E731
+    else:
+        measure = EstimatorSource(detector="exact").measure_frame
+    poses = sample_view_poses(scene, n_views, seed, ViewSamplerConfig(min_dist_m=0.12, max_dist_m=0.45))
     frames = []
     for i, T in enumerate(poses):
         fr = world.capture(T, float(i))
-        ms = est.measure(fr.flower_id, fr.depth, fr.camera, T, truth) if source == "oracle" else est.measure_frame(fr)
+        ms = measure(fr)
         frames.append((T, fr.depth, ms))
     return world, truth, frames
 

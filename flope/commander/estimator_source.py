@@ -65,7 +65,6 @@ class EstimatorSource:
             raise ValueError(f"detector must be 'exact', 'student' or a callable, got {detector!r}")
         self.min_score = float(min_score)
         self.n_frames = 0
-        self.ms_total = 0.0
 
     @property
     def __name__(self) -> str:  # shown in Table II's "measurement source" line
@@ -76,25 +75,25 @@ class EstimatorSource:
         dets = self._detect(frame)
         res = self.estimator.estimate(frame.rgb, frame.depth, frame.K, frame.world_from_camera, detections=dets)
         self.n_frames += 1
-        self.ms_total += float(res.timings_ms.get("total", 0.0))
         cam_pos = np.asarray(frame.world_from_camera, float)[:3, 3].copy()
         ids_map = getattr(frame, "flower_id", None)
         out = []
         for m in res.measurements:
             if m.score < self.min_score or not np.all(np.isfinite(m.x_world_m)):
                 continue  # no usable 3D point at all (no depth and no size prior): nothing to fuse
+            area = int(np.count_nonzero(m.mask))
             truth_id = -1  # scoring only (the flower most of the mask shows); never read by the map
             if ids_map is not None:
                 under = ids_map[m.mask]
                 under = under[under >= 0]
-                if len(under) * 2 > np.count_nonzero(m.mask):
+                if len(under) * 2 > area:
                     truth_id = int(np.bincount(under).argmax())
             out.append(Measurement(position_world=np.asarray(m.x_world_m, float),
                                    R_world_flower=np.asarray(m.R_world_flower, float),
                                    cov_position_world=np.asarray(m.position_cov_world, float),
                                    rot_sigma_rad=float(np.deg2rad(m.rot_sigma_deg)), depth_valid=bool(m.depth_valid),
                                    score=float(m.score), center_px=np.asarray(m.center_px, float),
-                                   camera_position_world=cam_pos, area_px=float(np.count_nonzero(m.mask)),
+                                   camera_position_world=cam_pos, area_px=float(area),
                                    sim_truth_id=truth_id))
         return out
 

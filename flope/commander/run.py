@@ -332,7 +332,7 @@ class Commander:
         cam_from_world = np.linalg.inv(T)
         z_live = float((cam_from_world[:3, :3] @ c.live + cam_from_world[:3, 3])[2])
         Kinv = np.linalg.inv(frame.K)
-        best, best_d, best_tid, best_area, best_m = None, self.cfg.servo_gate_m, None, float("nan"), None
+        best, best_d, best_tid, best_m = None, self.cfg.servo_gate_m, None, None
         for m, tid in pairs:
             if bool(m.depth_valid):
                 p = np.asarray(m.position_world, float)
@@ -342,31 +342,26 @@ class Commander:
             dd = float(np.linalg.norm(p - c.live))
             if dd < best_d:
                 best, best_d, best_tid, best_m = p, dd, tid, m
-                best_area = float(getattr(m, "area_px", float("nan")))
         c.steps += 1
         if self.debug:
             near = [float(np.linalg.norm(np.asarray(m.position_world) - c.live)) for m, _ in pairs]
             self.events.append({"t": c.clock, "arm": c.arm.name, "debug": "servo", "n": len(pairs),
                                 "nearest_mm": (min(near) * 1000) if near else None, "standoff": c.standoff,
                                 "dropped_depth": frame.dropped_depth})
-        if best is not None and not c.vis_checked and self.cfg.min_visible_fraction > 0 and np.isfinite(best_area) \
+        area = float(getattr(best_m, "area_px", float("nan")))
+        if best is not None and not c.vis_checked and self.cfg.min_visible_fraction > 0 and np.isfinite(area) \
                 and z_live > 0:
             c.vis_checked = True
             expected = np.pi * (frame.K[0, 0] * self.cfg.flower_radius_m / z_live) ** 2
-            if best_area < self.cfg.min_visible_fraction * expected:
-                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "target occluded from the approach",
-                                    "track": c.target, "visible_fraction": round(float(best_area / expected), 3)})
-                c.unreachable.add(c.target)
-                c.sm.on("unreachable", c.clock)
+            if area < self.cfg.min_visible_fraction * expected:
+                self._give_up(c, "target occluded from the approach", visible_fraction=round(area / expected, 3))
                 return
             # the camera should now see the flower's front; a close live view of its back means
             # the track's facing is flipped and the tip would come from behind
             to_cam = T[:3, 3] - best
             face = np.asarray(best_m.R_world_flower, float)[:, 2]
             if self.cfg.check_front and float(face @ to_cam) < -0.3 * float(np.linalg.norm(to_cam)):
-                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "target seen from behind", "track": c.target})
-                c.unreachable.add(c.target)
-                c.sm.on("unreachable", c.clock)
+                self._give_up(c, "target seen from behind")
                 return
         if best is None:
             c.lost += 1
@@ -402,6 +397,12 @@ class Commander:
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
+
+    def _give_up(self, c: _ArmCtx, event: str, **info) -> None:
+        """This arm gives its target up for good (logged) and retreats."""
+        self.events.append({"t": c.clock, "arm": c.arm.name, "event": event, "track": c.target, **info})
+        c.unreachable.add(c.target)
+        c.sm.on("unreachable", c.clock)
 
     def _step_rub(self, c: _ArmCtx) -> None:
         t = c.clock

@@ -304,20 +304,18 @@ class FlowerMap:
                     continue
                 d = float(np.linalg.norm(a.pos.x - b.pos.x))
                 if (a.pollinated or b.pollinated) and d < self.config.pollinated_merge_dist_m:
-                    keep, drop = (a, b) if a.pollinated else (b, a)
-                    keep.attempts += drop.attempts
-                    for k, v in drop.truth_votes.items():
-                        keep.truth_votes[k] = keep.truth_votes.get(k, 0) + v
-                    drop.status = DROPPED
-                    continue
-                if d < self.config.merge_dist_m and a.pos.mahalanobis2(b.pos.x, b.pos.P) < self.config.gate_chi2:
-                    keep, drop = (a, b) if a.hits >= b.hits else (b, a)
-                    if drop.pollinated:
-                        keep.pollinated = True
-                    keep.attempts += drop.attempts
-                    for k, v in drop.truth_votes.items():
-                        keep.truth_votes[k] = keep.truth_votes.get(k, 0) + v
-                    drop.status = DROPPED
+                    self._absorb(*((a, b) if a.pollinated else (b, a)))
+                elif d < self.config.merge_dist_m and a.pos.mahalanobis2(b.pos.x, b.pos.P) < self.config.gate_chi2:
+                    self._absorb(*((a, b) if a.hits >= b.hits else (b, a)))
+
+    @staticmethod
+    def _absorb(keep: FlowerTrack, drop: FlowerTrack) -> None:
+        """``drop`` is the same flower as ``keep``: its flags, attempts and votes go to ``keep``."""
+        keep.pollinated = keep.pollinated or drop.pollinated
+        keep.attempts += drop.attempts
+        for k, v in drop.truth_votes.items():
+            keep.truth_votes[k] = keep.truth_votes.get(k, 0) + v
+        drop.status = DROPPED
 
     def mark_pollinated(self, track_id: int) -> None:
         self.tracks[track_id].pollinated = True
