@@ -36,6 +36,7 @@ from ..refine.map import FlowerMap, MapConfig
 from ..refine.simulated import OracleNoisyEstimator, OracleNoiseConfig
 from ..robots.arm import Arm
 from ..robots.world import SimWorld
+from .motion import MotionConfig, plan_motion, via_configurations
 from .search import CoverageGrid, make_search
 from .states import ArmStateMachine, State
 
@@ -80,18 +81,29 @@ class CommanderConfig:
     press_m: float = 0.001
     approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
     max_attempts_per_track: int = 1
+    # an approach that failed (target occluded, seen from behind, lost, servo goal out of
+    # reach) blocks that direction for the flower; the next try comes from a direction at
+    # least ``blocked_cone_deg`` away; after ``max_tries_per_track`` failed tries it is given up
+    max_tries_per_track: int = 3
+    # the servo turns the tip toward the refined −facing when they are this close (a facing
+    # estimate farther off is not trusted over the planned direction)
+    facing_correction_cone_deg: float = 30.0
+    blocked_cone_deg: float = 15.0
     time_budget_s: float = 600.0
     max_frames: int = 400
     patience_views: int = 10
     min_initial_views: int = 6
     criteria: SuccessCriteria = field(default_factory=SuccessCriteria)
     faults: FaultConfig = field(default_factory=FaultConfig)
+    # keep the arm off the mapped flowers (via points; see :mod:`.motion`)
+    motion: MotionConfig = field(default_factory=MotionConfig)
 
     def to_json(self) -> dict:
-        d = {k: v for k, v in self.__dict__.items() if k not in ("criteria", "faults")}
+        d = {k: v for k, v in self.__dict__.items() if k not in ("criteria", "faults", "motion")}
         d["approach_tilts_deg"] = list(self.approach_tilts_deg)
         d["criteria"] = dict(self.criteria.__dict__)
         d["faults"] = dict(self.faults.__dict__)
+        d["motion"] = dict(self.motion.__dict__)
         return d
 
 
@@ -111,10 +123,13 @@ class _ArmCtx:
     pending_q: np.ndarray | None = None
     no_view: int = 0
     vis_checked: bool = False
+    visible_fraction: float = float("nan")
+    approach_err_mm: float = float("nan")   # simulation scoring only: map estimate at the approach vs truth
 
 
-def approach_directions(facing: np.ndarray, tilts_deg) -> list[np.ndarray]:
-    """Tip directions to try: −facing first, then tilted by each angle at 6 azimuths."""
+def approach_directions(facing: np.ndarray, tilts_deg, blocked=(), blocked_cone_deg: float = 15.0) -> list[np.ndarray]:
+    """Tip directions to try: −facing first, then tilted by each angle at 6 azimuths; none
+    within ``blocked_cone_deg`` of a ``blocked`` direction (one that failed before)."""
     d0 = -np.asarray(facing, float)
     out = [d0]
     E = tangent_basis(d0)
@@ -124,13 +139,17 @@ def approach_directions(facing: np.ndarray, tilts_deg) -> list[np.ndarray]:
         for k in range(6):
             a = 2 * np.pi * k / 6
             out.append(sphere_exp(d0, np.radians(t) * (np.cos(a) * E[:, 0] + np.sin(a) * E[:, 1])))
+    if len(blocked):
+        cos_min = np.cos(np.radians(blocked_cone_deg))
+        out = [d for d in out if all(float(np.dot(d, b)) < cos_min for b in blocked)]
     return out
 
 
-def plan_pollination(arm: Arm, position: np.ndarray, facing: np.ndarray, standoff_m: float, tilts_deg):
+def plan_pollination(arm: Arm, position: np.ndarray, facing: np.ndarray, standoff_m: float, tilts_deg,
+                     blocked=(), blocked_cone_deg: float = 15.0):
     """(approach direction, q at the standoff) for the first feasible direction, or None.
-    The contact pose must be reachable too."""
-    for d in approach_directions(facing, tilts_deg):
+    The contact pose must be reachable too. ``blocked``: directions not to use again."""
+    for d in approach_directions(facing, tilts_deg, blocked, blocked_cone_deg):
         q_c = arm.solve_tip(position, d, max_candidates=1)
         if q_c is None:
             continue
@@ -161,8 +180,8 @@ class Commander:
         self.views_since_progress = 0
         self.log = log
         self.debug = False
-        self.lost_count: dict[int, int] = {}
-        self.servo_fails: dict[tuple[str, int], int] = {}
+        self.blocked: dict[int, list[np.ndarray]] = {}   # track -> approach directions that failed
+        self.failed_tries: dict[int, int] = {}
         self._n_confirmed_last = (0, 0, 0)
 
     # ----------------------------------------------------------------- measuring
@@ -198,8 +217,38 @@ class Commander:
         return [(m, d.get(i)) for i, m in enumerate(ms)]
 
     # ----------------------------------------------------------------- motion
+    def _mapped_flowers(self, target: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (K, 3) of the flowers the map knows (every active track, pollinated ones
+        too) and a (K,) mask of the one the tip may touch (the target)."""
+        trs = self.map.active()
+        if not trs:
+            return np.zeros((0, 3)), np.zeros(0, bool)
+        return (np.stack([t.position_world for t in trs]),
+                np.array([t.id == target for t in trs], bool))
+
     def _move(self, c: _ArmCtx, q_to: np.ndarray, target: int | None = None) -> None:
-        """Move to ``q_to`` (joint-space line), letting the arm push the flowers it touches.
+        """Move to ``q_to`` along a path that keeps off the mapped flowers (:mod:`.motion`)."""
+        P, free = self._mapped_flowers(target)
+        path, n_hit = plan_motion(c.arm, c.arm.q, q_to, P, self.cfg.motion, tip_free=free)
+        if n_hit:
+            self.events.append({"t": c.clock, "arm": c.arm.name, "event": "no clear path",
+                                "mapped_flowers_in_the_way": n_hit, "state": c.sm.state.value})
+        for q in path:
+            self._move_segment(c, q, target)
+
+    def _path_cost(self, c: _ArmCtx):
+        """For the search: q -> mapped flowers the best path from here to q would touch."""
+        if not self.cfg.motion.enabled:
+            return None
+        P, free = self._mapped_flowers(None)
+        if len(P) == 0:
+            return None
+        q0 = c.arm.q.copy()
+        vias = via_configurations(c.arm, q0, self.cfg.motion)
+        return lambda q: plan_motion(c.arm, q0, q, P, self.cfg.motion, tip_free=free, vias=vias)[1]
+
+    def _move_segment(self, c: _ArmCtx, q_to: np.ndarray, target: int | None = None) -> None:
+        """One joint-space line to ``q_to``; the world lets the arm push the (true) flowers it touches.
         ``target``: a track being approached; the tip rod and camera may touch the real
         flower at the tip's goal (that is the point), the other links may not."""
         q0 = c.arm.q.copy()
@@ -238,7 +287,7 @@ class Commander:
             cands.append((np.linalg.norm(tr.position_world - c.arm.fk_tip()[:3, 3]), tr))
         for _, tr in sorted(cands, key=lambda x: x[0]):
             plan = plan_pollination(c.arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
-                                    self.cfg.approach_tilts_deg)
+                                    self.cfg.approach_tilts_deg, self.blocked.get(tr.id, ()), self.cfg.blocked_cone_deg)
             if plan is None:
                 c.unreachable.add(tr.id)
                 continue
@@ -276,7 +325,8 @@ class Commander:
                 (not self._pending_unready() or self.views_since_progress >= 4 * p):
             c.sm.on("finished", c.clock)
             return
-        prop = self.search.propose(c.arm, self.map, self.coverage, self.world.camera, self.rng)
+        prop = self.search.propose(c.arm, self.map, self.coverage, self.world.camera, self.rng,
+                                  path_cost=self._path_cost(c))
         if prop is None:
             # no reachable view this time: try again later; an arm that keeps failing stops
             c.no_view += 1
@@ -319,8 +369,12 @@ class Commander:
         self._move(c, c.pending_q, target=c.target)
         tr = self.map.tracks[c.target]
         c.live = tr.position_world
+        mt = tr.majority_truth()
+        truth = self.world.truth(c.clock)
+        c.approach_err_mm = float(np.linalg.norm(truth[mt][0] - c.live) * 1000) if mt in truth else float("nan")
         c.steps = c.lost = 0
         c.vis_checked = False
+        c.visible_fraction = float("nan")
         c.sm.on("reached", c.clock)
 
     def _step_servo(self, c: _ArmCtx) -> None:
@@ -353,56 +407,61 @@ class Commander:
                 and z_live > 0:
             c.vis_checked = True
             expected = np.pi * (frame.K[0, 0] * self.cfg.flower_radius_m / z_live) ** 2
+            c.visible_fraction = area / expected
             if area < self.cfg.min_visible_fraction * expected:
-                self._give_up(c, "target occluded from the approach", visible_fraction=round(area / expected, 3))
+                self._failed_try(c, "target occluded from the approach", visible_fraction=round(area / expected, 3))
                 return
             # the camera should now see the flower's front; a close live view of its back means
             # the track's facing is flipped and the tip would come from behind
             to_cam = T[:3, 3] - best
             face = np.asarray(best_m.R_world_flower, float)[:, 2]
             if self.cfg.check_front and float(face @ to_cam) < -0.3 * float(np.linalg.norm(to_cam)):
-                self._give_up(c, "target seen from behind")
+                self._failed_try(c, "target seen from behind")
                 return
         if best is None:
             c.lost += 1
             if c.lost > self.cfg.servo_max_lost or c.steps > self.cfg.servo_max_steps:
-                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "target lost", "track": c.target})
-                self.lost_count[c.target] = self.lost_count.get(c.target, 0) + 1
-                if self.lost_count[c.target] >= 2:   # give it up (for every arm)
-                    for x in self.ctx:
-                        x.unreachable.add(c.target)
-                c.sm.on("lost", c.clock)
+                self._failed_try(c, "target lost", "lost")
             return
         if self.cfg.servo_live == "track" and best_tid == c.target and tr is not None:
             best = tr.position_world.copy()  # the filter's estimate, this frame's measurement fused in
         c.live = best
         c.lost = 0
+        d_planned = c.approach_dir.copy()
         d = -tr.facing_world if tr is not None else c.approach_dir
         # keep the approach direction chosen for reachability, corrected by the refined facing
-        d = c.approach_dir if np.dot(d, c.approach_dir) < np.cos(np.radians(30)) else \
+        d = c.approach_dir if np.dot(d, c.approach_dir) < np.cos(np.radians(self.cfg.facing_correction_cone_deg)) else \
             (c.approach_dir + d) / np.linalg.norm(c.approach_dir + d)
         c.approach_dir = d / np.linalg.norm(d)
         c.standoff *= (1.0 - self.cfg.servo_gain)
         contact = c.standoff < self.cfg.contact_m or c.steps >= self.cfg.servo_max_steps
         goal = c.live + (self.cfg.press_m if contact else -c.standoff) * c.approach_dir
         q = c.arm.solve_tip(goal, c.approach_dir, q0=c.arm.q, max_candidates=1, keep_twist=True)
+        if q is None and not np.allclose(c.approach_dir, d_planned):
+            # the facing correction turned the tip out of reach: keep the planned direction
+            c.approach_dir = d_planned
+            goal = c.live + (self.cfg.press_m if contact else -c.standoff) * c.approach_dir
+            q = c.arm.solve_tip(goal, c.approach_dir, q0=c.arm.q, max_candidates=1, keep_twist=True)
         if q is None:
-            self.events.append({"t": c.clock, "arm": c.arm.name, "event": "servo goal unreachable", "track": c.target})
-            # twice for the same flower: this arm gives it up (else search -> approach -> servo
-            # would replan the same hopeless approach for ever)
-            self.servo_fails[(c.arm.name, c.target)] = self.servo_fails.get((c.arm.name, c.target), 0) + 1
-            if self.servo_fails[(c.arm.name, c.target)] >= 2:
-                c.unreachable.add(c.target)
-            c.sm.on("unreachable", c.clock)
+            self._failed_try(c, "servo goal unreachable")
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
 
-    def _give_up(self, c: _ArmCtx, event: str, **info) -> None:
-        """This arm gives its target up for good (logged) and retreats."""
-        self.events.append({"t": c.clock, "arm": c.arm.name, "event": event, "track": c.target, **info})
-        c.unreachable.add(c.target)
-        c.sm.on("unreachable", c.clock)
+    def _failed_try(self, c: _ArmCtx, event: str, transition: str = "unreachable", **info) -> None:
+        """This try at the target failed (logged): its approach direction is blocked for the
+        flower, the arm retreats; after ``max_tries_per_track`` failed tries (any arms) the
+        flower is given up by every arm."""
+        tid = c.target
+        self.blocked.setdefault(tid, []).append(np.asarray(c.approach_dir, float).copy())
+        n = self.failed_tries[tid] = self.failed_tries.get(tid, 0) + 1
+        given_up = n >= self.cfg.max_tries_per_track
+        self.events.append({"t": c.clock, "arm": c.arm.name, "event": event, "track": tid, "try": n,
+                            "given_up": given_up, **info})
+        if given_up:
+            for x in self.ctx:
+                x.unreachable.add(tid)
+        c.sm.on(transition, c.clock)
 
     def _step_rub(self, c: _ArmCtx) -> None:
         t = c.clock
@@ -427,6 +486,11 @@ class Commander:
                               "majority_truth": tr.majority_truth(), "success": bool(ok),
                               "tip_error_mm": float(dists[k] * 1000), "angle_error_deg": ang,
                               "servo_steps": c.steps, "tip_to_majority_mm": err_mt,
+                              "visible_fraction": round(float(c.visible_fraction), 3),
+                              "approach_track_err_mm": round(c.approach_err_mm, 2),
+                              "track_facing_err_deg": float(np.degrees(np.arccos(np.clip(
+                                  tr.facing_world @ truth[mt][1][:, 2], -1, 1)))) if mt in truth else float("nan"),
+                              "failed_tries_before": self.failed_tries.get(c.target, 0),
                               # perception vs control: the live estimate steered to, against the true centre
                               "live_err_mm": float(np.linalg.norm(P[k] - c.live) * 1000) if c.live is not None else float("nan"),
                               "track_err_mm": float(np.linalg.norm(truth[mt][0] - tr.position_world) * 1000) if mt in truth else float("nan")})

@@ -87,13 +87,21 @@ class RandomSearch:
     def __init__(self, lo: np.ndarray, hi: np.ndarray, tries: int = 12):
         self.lo, self.hi, self.tries = np.asarray(lo, float), np.asarray(hi, float), tries
 
-    def propose(self, arm, fmap: FlowerMap, coverage: CoverageGrid, camera: PinholeCamera, rng):
+    def propose(self, arm, fmap: FlowerMap, coverage: CoverageGrid, camera: PinholeCamera, rng, path_cost=None):
+        """A random reachable view; with ``path_cost`` (q -> mapped flowers the way there
+        touches), the first whose way is clear, else the least obstructed of the tries."""
+        best, best_cost = None, np.inf
         for target in _plant_targets(self.lo, self.hi, rng, self.tries):
             eye = _random_eye(target, self.lo, self.hi, rng)
             q = arm.solve_camera_look(eye, target)
-            if q is not None:
+            if q is None:
+                continue
+            cost = 0 if path_cost is None else path_cost(q)
+            if cost == 0:
                 return q, arm.fk_camera(q)
-        return None
+            if cost < best_cost:
+                best, best_cost = (q, arm.fk_camera(q)), cost
+        return best
 
 
 class NextBestViewSearch:
@@ -102,10 +110,10 @@ class NextBestViewSearch:
     name = "nbv"
 
     def __init__(self, lo: np.ndarray, hi: np.ndarray, n_candidates: int = 16, w_explore: float = 0.04,
-                 w_time: float = 0.25):
+                 w_time: float = 0.25, w_obstructed: float = 1.0):
         self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
         self.n = n_candidates
-        self.w_explore, self.w_time = w_explore, w_time
+        self.w_explore, self.w_time, self.w_obstructed = w_explore, w_time, w_obstructed
 
     def _candidates(self, fmap: FlowerMap, rng):
         cands = []
@@ -154,14 +162,23 @@ class NextBestViewSearch:
         gain += self.w_explore * coverage.unseen_in_view(camera, world_from_camera)
         return gain - self.w_time * arm.timing.move_s(arm.q, q)
 
-    def propose(self, arm, fmap: FlowerMap, coverage: CoverageGrid, camera: PinholeCamera, rng):
-        best, best_s = None, -np.inf
+    def propose(self, arm, fmap: FlowerMap, coverage: CoverageGrid, camera: PinholeCamera, rng, path_cost=None):
+        """The best-scoring candidate; with ``path_cost`` (q -> mapped flowers the way there
+        touches), each touched flower costs ``w_obstructed``."""
+        scored = []
         for eye, target in self._candidates(fmap, rng):
             q = arm.solve_camera_look(eye, target)
             if q is None:
                 continue
             T = arm.fk_camera(q)
-            s = self.score(T, arm, q, fmap, coverage, camera)
+            scored.append((self.score(T, arm, q, fmap, coverage, camera), q, T))
+        scored.sort(key=lambda x: -x[0])
+        best, best_s = None, -np.inf
+        for s, q, T in scored:
+            if s <= best_s:
+                break  # the penalty only lowers a score: no later candidate can win
+            if path_cost is not None:
+                s -= self.w_obstructed * path_cost(q)
             if s > best_s:
                 best, best_s = (q, T), s
         return best

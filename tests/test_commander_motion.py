@@ -1,0 +1,93 @@
+"""The Commander keeps its arm off the flowers it has mapped, and a failed approach is retried
+from another direction before the flower is given up."""
+
+import numpy as np
+import pytest
+
+from flope.commander.motion import MotionConfig, arm_polyline, path_hits, plan_motion, segment_point_distances
+from flope.commander.run import approach_directions, plan_pollination
+from flope.robots import make_robot
+
+
+@pytest.fixture(scope="module")
+def ur5():
+    return make_robot("ur5")[0]
+
+
+def test_segment_point_distances_against_hand_computed():
+    a = np.array([[0.0, 0, 0], [0, 0, 0]])
+    b = np.array([[1.0, 0, 0], [0, 0, 1]])
+    p = np.array([[0.5, 0.2, 0.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.5]])
+    D = segment_point_distances(a, b, p)
+    np.testing.assert_allclose(D[0], [0.2, 1.0, 0.5], atol=1e-12)
+    np.testing.assert_allclose(D[1], [np.hypot(0.5, 0.2), 2.0, 0.0], atol=1e-12)
+
+
+def _a_move(arm):
+    q0 = arm.q_home.copy()
+    T = arm.fk_tip(q0)
+    q1 = arm.solve_tip(T[:3, 3] + np.array([0.0, 0.25, -0.15]), T[:3, 2], q0=q0, max_candidates=1)
+    assert q1 is not None
+    return q0, q1
+
+
+def test_a_flower_on_the_direct_line_is_detoured(ur5):
+    q0, q1 = _a_move(ur5)
+    mid = 0.5 * (q0 + q1)
+    pts, _ = arm_polyline(ur5, mid)
+    flower = pts[-2][None]          # where the tip passes half way: a mapped flower there
+    cfg = MotionConfig()
+    assert path_hits(ur5, [q0, q1], flower, cfg) == {0}
+    path, n_hit = plan_motion(ur5, q0, q1, flower, cfg)
+    assert n_hit == 0 and len(path) >= 2            # via point(s), then the goal
+    np.testing.assert_allclose(path[-1], q1)
+    assert path_hits(ur5, [q0, *path], flower, cfg) == set()
+
+
+def test_clear_line_and_no_map_go_direct(ur5):
+    q0, q1 = _a_move(ur5)
+    far = np.array([[5.0, 5.0, 5.0]])
+    assert plan_motion(ur5, q0, q1, far)[0][0] is q1 or np.allclose(plan_motion(ur5, q0, q1, far)[0][0], q1)
+    assert len(plan_motion(ur5, q0, q1, far)[0]) == 1
+    assert len(plan_motion(ur5, q0, q1, np.zeros((0, 3)))[0]) == 1
+    # the flower being approached may touch the tip rod: it is not an obstacle to the tip
+    T1 = ur5.fk_tip(q1)
+    target = T1[:3, 3][None]
+    assert path_hits(ur5, [q0, q1], target, MotionConfig(), tip_free=np.array([True])) == set()
+    assert path_hits(ur5, [q0, q1], target, MotionConfig()) == {0}
+
+
+def test_blocked_directions_are_not_tried_again(ur5):
+    facing = np.array([1.0, 0.0, 0.0])
+    all_dirs = approach_directions(facing, (0.0, 12.0, 24.0))
+    assert len(all_dirs) == 13
+    blocked = [all_dirs[0]]
+    rest = approach_directions(facing, (0.0, 12.0, 24.0), blocked, blocked_cone_deg=15.0)
+    assert len(rest) == 6                                   # only the 24° ring is left
+    assert all(np.degrees(np.arccos(np.clip(d @ blocked[0], -1, 1))) > 15.0 for d in rest)
+    # a flower in front of the UR5: the plan avoids the blocked head-on direction
+    position = ur5.fk_tip(ur5.q_home)[:3, 3] + np.array([-0.1, 0.0, 0.0])
+    d0, _ = plan_pollination(ur5, position, facing, 0.06, (0.0, 12.0, 24.0))
+    d1, _ = plan_pollination(ur5, position, facing, 0.06, (0.0, 12.0, 24.0), blocked=[d0])
+    assert np.degrees(np.arccos(np.clip(d0 @ d1, -1, 1))) > 15.0
+
+
+def test_failed_tries_then_given_up(tmp_path):
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine, State
+
+    com = Commander.__new__(Commander)          # the bookkeeping only: no world needed
+    com.cfg = CommanderConfig(max_tries_per_track=3)
+    com.events, com.blocked, com.failed_tries = [], {}, {}
+    arm = SimpleNamespace(name="ur5")
+    c = _ArmCtx(arm=arm, sm=ArmStateMachine("ur5"))
+    com.ctx = [c]
+    for k in range(3):
+        c.sm.state, c.target, c.approach_dir = State.SERVO, 7, np.array([0.0, 0.0, float(k + 1)])
+        com._failed_try(c, "target occluded from the approach")
+        assert c.sm.state == State.RETREAT
+        assert (7 in c.unreachable) == (k == 2)
+    assert len(com.blocked[7]) == 3 and com.failed_tries[7] == 3
+    assert [e["given_up"] for e in com.events] == [False, False, True]
