@@ -27,11 +27,14 @@ def pollinate(scene: Annotated[Path, typer.Argument(help="Scene folder (gaussian
               out: Annotated[Path, typer.Option(help="Folder for the JSON and the run logs.")] = Path("out/pollinate"),
               width: Annotated[int, typer.Option(help="Eye-in-hand image width (D405 optics scaled).")] = 640,
               height: Annotated[int, typer.Option(help="Eye-in-hand image height.")] = 360,
-              max_frames: Annotated[int, typer.Option(help="Frame (render) budget per run.")] = 250,
-              time_budget: Annotated[float, typer.Option(help="Simulated robot time per run (s).")] = 600.0,
+              max_frames: Annotated[int, typer.Option(help="Frame (render) budget per run.")] = 400,
+              time_budget: Annotated[float, typer.Option(help="Simulated robot time per run (s).")] = 1200.0,
               faults: Annotated[bool, typer.Option(help="Frame drops, depth dropouts, (StickBug) an arm failure.")] = True,
               displacement: Annotated[bool, typer.Option(help="Arm links that touch a flower push it.")] = True,
               sway: Annotated[float, typer.Option(help="Flower sway amplitude (m).")] = 0.0015,
+              min_visible_fraction: Annotated[float, typer.Option(help="Give an approach up when the target shows less "
+                                                                  "than this share of a flower disc at the first servo "
+                                                                  "frame (then try another direction).")] = 0.5,
               source: Annotated[str, typer.Option(help="Measurements: 'estimator' (the real P(I,D): PoseNet + depth "
                                                        "uplift on exact-teacher masks), 'student' (P(I,D) on the "
                                                        "YOLO student's detections) or 'oracle' (simulated: truth + noise).")] = "estimator") -> None:
@@ -56,7 +59,8 @@ def pollinate(scene: Annotated[Path, typer.Argument(help="Scene folder (gaussian
 
             est = EstimatorSource(detector="exact" if source == "estimator" else "student")
         doc = pollinate_runs(scene, robot, runs, searches, seed, out, width, height, max_frames, time_budget,
-                             faults, displacement, sway, progress=lambda m: console.print(m), estimator=est)
+                             faults, displacement, sway, progress=lambda m: console.print(m), estimator=est,
+                             min_visible_fraction=min_visible_fraction)
     except FlopeError as e:
         console.print(f"[red]error:[/red] {e}")
         raise typer.Exit(2)

@@ -75,7 +75,7 @@ class CommanderConfig:
     # of ``flower_radius_m`` would cover at the live distance; less means a leaf hides it from
     # the approach side (its estimate is then biased by cm, and the tip would hit the leaf):
     # the arm gives that flower up instead of rubbing a leaf. 0 disables the check.
-    min_visible_fraction: float = 0.3
+    min_visible_fraction: float = 0.5
     flower_radius_m: float = 0.0149
     check_front: bool = True
     press_m: float = 0.001
