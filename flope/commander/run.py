@@ -36,7 +36,7 @@ from ..refine.map import FlowerMap, MapConfig
 from ..refine.simulated import OracleNoisyEstimator, OracleNoiseConfig
 from ..robots.arm import Arm
 from ..robots.world import SimWorld
-from .motion import MotionConfig, plan_motion, via_configurations
+from .motion import MotionConfig, arm_polyline, plan_motion, via_configurations
 from .search import CoverageGrid, make_search
 from .states import ArmStateMachine, State
 
@@ -253,14 +253,9 @@ class Commander:
         flower at the tip's goal (that is the point), the other links may not."""
         q0 = c.arm.q.copy()
         dur = c.arm.timing.move_s(q0, q_to)
-        polys = []
-        for s in np.linspace(0.0, 1.0, 5)[1:]:
-            q = q0 + s * (q_to - q0)
-            pts = c.arm.link_points(q)
-            cam = c.arm.camera_point(q)
-            polys.append(np.vstack([pts, cam[None]]))
-        n_seg = len(polys[0]) - 1
-        radii = [c.arm.link_radius_m * 0.5] * (n_seg - 2) + [c.arm.tool_radius_m, 0.012]
+        # the same arm polyline and link radii the planner checks against the map
+        lines = [arm_polyline(c.arm, q0 + s * (q_to - q0)) for s in np.linspace(0.0, 1.0, 5)[1:]]
+        polys, radii = [pts for pts, _ in lines], lines[0][1]
         t_end = c.clock + dur
         meant = None
         if target is not None:
