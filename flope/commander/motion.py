@@ -110,8 +110,8 @@ def plan_motion(arm: Arm, q_from: np.ndarray, q_to: np.ndarray, flowers_world: n
     best: list = [None, None]   # path, (hits, duration)
 
     def scan(paths) -> bool:
-        for p in sorted(paths, key=lambda p: path_duration(arm, p)):
-            key = (len(path_hits(arm, p, flowers_world, cfg, tip_free)), path_duration(arm, p))
+        for dur, p in sorted(((path_duration(arm, p), p) for p in paths), key=lambda x: x[0]):
+            key = (len(path_hits(arm, p, flowers_world, cfg, tip_free)), dur)
             if best[1] is None or key < best[1]:
                 best[0], best[1] = p, key
             if key[0] == 0:

@@ -403,8 +403,8 @@ class Commander:
             c.vis_checked = True
             expected = np.pi * (frame.K[0, 0] * self.cfg.flower_radius_m / z_live) ** 2
             c.visible_fraction = area / expected
-            if area < self.cfg.min_visible_fraction * expected:
-                self._failed_try(c, "target occluded from the approach", visible_fraction=round(area / expected, 3))
+            if c.visible_fraction < self.cfg.min_visible_fraction:
+                self._failed_try(c, "target occluded from the approach", visible_fraction=round(c.visible_fraction, 3))
                 return
             # the camera should now see the flower's front; a close live view of its back means
             # the track's facing is flipped and the tip would come from behind
@@ -430,13 +430,16 @@ class Commander:
         c.approach_dir = d / np.linalg.norm(d)
         c.standoff *= (1.0 - self.cfg.servo_gain)
         contact = c.standoff < self.cfg.contact_m or c.steps >= self.cfg.servo_max_steps
-        goal = c.live + (self.cfg.press_m if contact else -c.standoff) * c.approach_dir
-        q = c.arm.solve_tip(goal, c.approach_dir, q0=c.arm.q, max_candidates=1, keep_twist=True)
+        along = self.cfg.press_m if contact else -c.standoff
+
+        def solve(d):
+            return c.arm.solve_tip(c.live + along * d, d, q0=c.arm.q, max_candidates=1, keep_twist=True)
+
+        q = solve(c.approach_dir)
         if q is None and not np.allclose(c.approach_dir, d_planned):
             # the facing correction turned the tip out of reach: keep the planned direction
             c.approach_dir = d_planned
-            goal = c.live + (self.cfg.press_m if contact else -c.standoff) * c.approach_dir
-            q = c.arm.solve_tip(goal, c.approach_dir, q0=c.arm.q, max_candidates=1, keep_twist=True)
+            q = solve(c.approach_dir)
         if q is None:
             self._failed_try(c, "servo goal unreachable")
             return
