@@ -97,6 +97,23 @@ def test_yolo_export_readable_by_ultralytics(synthetic_dataset, tmp_path):
         assert (canvas.astype(bool) & m).sum() / m.sum() > 0.8
 
 
+def test_yolo_export_extra_datasets_all_train(synthetic_dataset, tmp_path):
+    """Views of extra datasets (other plants) all land in the training split, with their labels."""
+    from flope.dataset import BopDataset
+
+    yaml_path = export_yolo_seg(synthetic_dataset, ExactTeacher(), tmp_path / "yolo", val_fraction=0.34, seed=0,
+                                extra_datasets=[synthetic_dataset])
+    meta = json.loads((yaml_path.parent / "export.json").read_text())
+    assert meta["val_images"] == 2 and meta["train_images"] == 4 + 6
+    assert len(meta["extra_datasets"]) == 1
+    ds = BopDataset(synthetic_dataset)
+    extra = sorted((tmp_path / "yolo" / "labels" / "train").glob("c*.txt"))
+    assert len(extra) == len(ds)
+    assert not list((tmp_path / "yolo" / "labels" / "val").glob("c*.txt"))
+    n_lines = sum(len([r for r in f.read_text().split("\n") if r]) for f in extra)
+    assert n_lines == sum(len(ExactTeacher().label(ds[i])) for i in range(len(ds)))
+
+
 def test_tiny_training_run_offline(trained):
     ckpt = load_checkpoint(trained)  # weights_only=True
     assert ckpt["format"] == "flope.detector/1" and ckpt["meta"]["imgsz"] == 96

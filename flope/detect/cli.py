@@ -43,6 +43,7 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
                    out: Path = typer.Option(Path("runs/detector"), help="Output folder (detector.pt, train.json, Ultralytics run)."),
                    teacher: str = typer.Option("exact", help="'exact' (renderer flower-id maps), 'grounded-sam', or a labels folder from teacher-label."),
                    val: Optional[Path] = typer.Option(None, help="Validation BOP dataset (default: a split of DATASET)."),
+                   extra: list[Path] = typer.Option([], "--extra", help="More training BOP datasets (e.g. renders of other plants); all their views train. Repeatable."),
                    epochs: int = typer.Option(60), imgsz: int = typer.Option(640), batch: int = typer.Option(16),
                    model: str = typer.Option("yolo11n-seg.yaml", help="Ultralytics model yaml."),
                    pretrained: Optional[Path] = typer.Option(None, help="Local pretrained Ultralytics .pt to start from."),
@@ -68,7 +69,7 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
     try:
         p = train(dataset, out, teacher=teacher, val_dataset=val, epochs=epochs, imgsz=imgsz, batch=batch, model=model,
                   pretrained=pretrained, device=device, workers=workers, seed=seed, val_fraction=val_fraction,
-                  overwrite=overwrite, command=cmd, close_mosaic=close_mosaic, nbs=nbs,
+                  overwrite=overwrite, command=cmd, close_mosaic=close_mosaic, nbs=nbs, extra_datasets=extra,
                   **({"time": hours} if hours else {}), **({"cache": "ram"} if cache else {}),
                   **({"optimizer": optimizer} if optimizer else {}), **({"lr0": lr0} if lr0 is not None else {}),
                   **({"warmup_epochs": warmup_epochs} if warmup_epochs is not None else {}))

@@ -48,7 +48,7 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
                    epochs: int = 60, imgsz: int = 640, batch: int = 16, model: str = "yolo11n-seg.yaml",
                    pretrained: str | Path | None = None, device: str | None = None, workers: int = 2, seed: int = 0,
                    val_fraction: float = 0.1, patience: int = 100, plots: bool = False, overwrite: bool = False,
-                   nbs: int | None = None,
+                   nbs: int | None = None, extra_datasets=(),
                    command: str | None = None, verbose: bool = False, **ultralytics_args) -> Path:
     """Train the student on ``dataset`` (path or BopDataset) labelled by ``teacher``; returns
     ``OUT/detector.pt``. ``ultralytics_args`` go to ``YOLO.train`` unchanged (e.g. ``mosaic=0.5``,
@@ -56,7 +56,8 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
     (trusted file, read by Ultralytics); None trains from scratch. ``nbs``: Ultralytics' nominal
     batch size; it accumulates gradients over ``nbs / batch`` batches per optimizer step (its
     default 64 gives only ~150 steps in 30 CPU epochs of 300 views at batch 16, far too few from
-    scratch), so flope defaults it to ``batch``: one step per batch."""
+    scratch), so flope defaults it to ``batch``: one step per batch. ``extra_datasets``: more
+    training datasets (all their views train; see :func:`export_yolo_seg`)."""
     out = Path(out_dir).resolve()
     if (out / "detector.pt").exists() and not overwrite:
         raise OutputExistsError(f"{out / 'detector.pt'}: exists; pass overwrite=True (--overwrite)")
@@ -66,7 +67,7 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
     vt = resolve_teacher(val_teacher) if val_teacher is not None else None
     t0 = time.perf_counter()
     data_yaml = export_yolo_seg(ds, t, out / "yolo_data", val_fraction=val_fraction, val_dataset=val_dataset,
-                                val_teacher=vt, seed=seed, overwrite=True)
+                                val_teacher=vt, seed=seed, overwrite=True, extra_datasets=extra_datasets)
     t_export = time.perf_counter() - t0
 
     ultralytics_offline()
@@ -87,7 +88,7 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
     if metrics is not None and hasattr(metrics, "results_dict"):
         results = {k: float(v) for k, v in metrics.results_dict.items()}
     meta = {"imgsz": int(imgsz), "epochs": int(epochs), "model": str(model), "pretrained": str(pretrained) if pretrained else None,
-            "dataset": dataset_root(ds), "val_dataset": str(val_dataset) if val_dataset is not None else None,
+            "dataset": dataset_root(ds), "extra_datasets": [str(e) for e in extra_datasets], "val_dataset": str(val_dataset) if val_dataset is not None else None,
             "teacher": t.config(), "seed": int(seed), "nbs": int(nbs) if nbs else int(batch), "val_metrics": results, "command": command}
     ckpt_path = save_checkpoint(yolo.model, out / "detector.pt", meta=meta)
     write_json_atomic(out / "train.json", dict(meta, format="flope.detector_train/1", batch=int(batch),

@@ -86,12 +86,15 @@ def split_views(n: int, val_fraction: float, seed: int = 0) -> np.ndarray:
 
 
 def export_yolo_seg(dataset, teacher, out_dir: str | Path, val_fraction: float = 0.1, val_dataset=None,
-                    val_teacher=None, seed: int = 0, min_pixels: int = 20, overwrite: bool = False) -> Path:
+                    val_teacher=None, seed: int = 0, min_pixels: int = 20, overwrite: bool = False,
+                    extra_datasets=()) -> Path:
     """Write ``dataset`` (path or BopDataset) labelled by ``teacher`` (anything with
     ``label(view) -> Detections``: a teacher or :class:`TeacherLabels`) as a YOLO-seg dataset.
 
     Validation images: ``val_dataset`` (labelled by ``val_teacher``, default ``teacher``) when
-    given, else a seeded ``val_fraction`` of ``dataset``'s views. Returns the data.yaml path.
+    given, else a seeded ``val_fraction`` of ``dataset``'s views. ``extra_datasets``: more
+    datasets (e.g. renders of other plants) whose views all go to the training split, labelled
+    by ``teacher``. Returns the data.yaml path.
     """
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
@@ -107,6 +110,12 @@ def export_yolo_seg(dataset, teacher, out_dir: str | Path, val_fraction: float =
     else:
         is_val = split_views(len(ds), val_fraction, seed)
         jobs += [(ds, teacher, "val" if is_val[i] else "train", "a", i) for i in range(len(ds))]
+    extras = [open_dataset(e) for e in extra_datasets]
+    if len(extras) > 23:
+        raise ValueError(f"extra_datasets: at most 23 datasets, got {len(extras)}")
+    for k, eds in enumerate(extras):
+        tag = chr(ord("c") + k)
+        jobs += [(eds, teacher, "train", tag, i) for i in range(len(eds))]
     for split in ("train", "val"):
         (out / "images" / split).mkdir(parents=True, exist_ok=True)
         (out / "labels" / split).mkdir(parents=True, exist_ok=True)
@@ -131,6 +140,7 @@ def export_yolo_seg(dataset, teacher, out_dir: str | Path, val_fraction: float =
     write_json_atomic(out / "export.json", {
         "format": "flope.yolo_seg_export/1", "dataset": dataset_root(ds),
         "val_dataset": dataset_root(open_dataset(val_dataset)) if val_dataset is not None else None,
+        "extra_datasets": [dataset_root(e) for e in extras],
         "teacher": teacher.config() if hasattr(teacher, "config") else str(teacher),
         "val_fraction": val_fraction if val_dataset is None else None, "seed": seed, "min_pixels": min_pixels,
         "train_images": counts["train"][0], "train_instances": counts["train"][1],
