@@ -91,3 +91,42 @@ def test_failed_tries_then_given_up(tmp_path):
         assert (7 in c.unreachable) == (k == 2)
     assert len(com.blocked[7]) == 3 and com.failed_tries[7] == 3
     assert [e["given_up"] for e in com.events] == [False, False, True]
+
+
+def test_blind_finish_only_when_the_map_is_sure(ur5):
+    """A target the close view does not show is finished on the map's estimate when the map
+    knows it within blind_max_sigma_p_m; otherwise nothing moves (the caller fails the try)."""
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine, State
+
+    com = Commander.__new__(Commander)
+    com.cfg = CommanderConfig(blind_max_sigma_p_m=0.0025)
+    com.events = []
+    moved = []
+
+    def move(c, q, target=None):  # the world's physics step is not what this test is about
+        moved.append(q)
+        c.arm.q = q
+
+    com._move = move
+    q_home = ur5.q.copy()
+    tip = ur5.fk_tip()
+    goal = tip[:3, 3] + 0.05 * tip[:3, 2]
+    for sigma, expect in ((0.005, False), (0.002, True)):
+        ur5.q = q_home.copy()
+        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
+        c.sm.state, c.target, c.live = State.SERVO, 3, goal.copy()
+        c.approach_dir = tip[:3, 2].copy()
+        tr = SimpleNamespace(sigma_p_m=sigma, facing_world=-tip[:3, 2])
+        assert com._blind_finish(c, tr, "target occluded from the approach") is expect
+        assert c.blind is expect
+        if expect:
+            assert c.sm.state == State.RUB
+            t = ur5.fk_tip()
+            assert np.linalg.norm(t[:3, 3] - (goal + com.cfg.press_m * tip[:3, 2])) < 1e-3
+            assert "blind finish" in com.events[-1]["event"]
+        else:
+            assert c.sm.state == State.SERVO and not moved
+    ur5.q = q_home

@@ -47,9 +47,15 @@ def test_estimator_geometry_with_stub_orienter():
     res = est(rgb, depth, K, T)
     assert len(res) == 2 and set(res.timings_ms) >= {"detect", "crop", "orient", "uplift", "total"}
     a, b = res.measurements
-    # flower 1: centre pixel (100, 80) at z = 0.3 -> x = 0.3 * K^-1 (100, 80, 1)
-    expect = 0.3 * np.array([(100 - 159.5) / 300, (80 - 119.5) / 300, 1.0])
+    # flower 1: centre pixel (100, 80) at z = 0.3 -> x = 0.3 * K^-1 (100, 80, 1), then the
+    # pistil top stands origin_offset_m in front of that surface, along the facing
+    surface = 0.3 * np.array([(100 - 159.5) / 300, (80 - 119.5) / 300, 1.0])
+    expect = surface + est.config.origin_offset_m * a.facing_camera
     np.testing.assert_allclose(a.x_camera_m, expect, atol=1e-6)
+    assert est.config.origin_offset_m > 0 and float(np.linalg.norm(a.x_camera_m)) < float(np.linalg.norm(surface))
+    est0 = Estimator(StubOrienter(), detector=lambda im: det,
+                     config=EstimatorConfig(center_source="detector", orientation="net", origin_offset_m=0.0))
+    np.testing.assert_allclose(est0(rgb, depth, K, T).measurements[0].x_camera_m, surface, atol=1e-6)
     np.testing.assert_allclose(a.x_world_m, T[:3, :3] @ expect + T[:3, 3], atol=1e-9)
     assert a.depth_valid and a.depth_source == "center"
     # orientation: facing the crop camera, i.e. against the ray through the box centre

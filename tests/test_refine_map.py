@@ -92,6 +92,30 @@ def test_save_load_roundtrip(tmp_path, rng):
     assert np.allclose(m2.tracks[0].R_world_flower, fmap.tracks[0].R_world_flower)
 
 
+def test_track_of_a_swaying_flower_seen_now_and_then_gets_sure(rng):
+    """Sway is bounded, not a random walk: a flower seen every 10 s keeps gaining certainty,
+    reaches the ready threshold, and its position stays honest (within 3 sigma)."""
+    truth = np.array([0.1, 0.2, 0.5])
+    fmap = FlowerMap(MapConfig())
+    for k in range(30):
+        sway = 0.0015 * np.sin(2 * np.pi * 10.0 * k / 4.3) * np.array([1.0, 0, 0])
+        fmap.update([meas(truth + sway, [1, 0, 0], rng, sigma=0.003, rot_deg=3.0)], 10.0 * k)
+    (tr,) = fmap.tracks.values()
+    assert tr.sigma_p_m <= 0.002 and tr.ready(fmap.config)
+    assert np.linalg.norm(tr.position_world - truth) <= 3 * tr.sigma_p_m
+
+
+def test_saved_map_keeps_its_position_model(tmp_path, rng):
+    fmap = FlowerMap(MapConfig(position_q_m2_per_s=1e-7, sway_sigma_m=0.002), autosave_path=tmp_path / "map.json")
+    for k in range(4):
+        fmap.update([meas([0, 0, 0.5], [1, 0, 0], rng)], float(k))
+    m2 = FlowerMap.load(tmp_path / "map.json")
+    assert m2.config.sway_sigma_m == 0.002 and m2.tracks[0].pos.q_m2_per_s == 1e-7
+    m2.update([meas([0, 0, 0.5], [1, 0, 0], rng)], 10.0)
+    fmap.update([meas([0, 0, 0.5], [1, 0, 0], np.random.default_rng(5))], 10.0)
+    assert m2.tracks[0].hits == fmap.tracks[0].hits
+
+
 WRITER = textwrap.dedent("""
     import sys, numpy as np
     from flope.geometry.rotations import frame_from_z

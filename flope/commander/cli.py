@@ -35,6 +35,9 @@ def pollinate(scene: Annotated[Path, typer.Argument(help="Scene folder (gaussian
               min_visible_fraction: Annotated[float, typer.Option(help="Give an approach up when the target shows less "
                                                                   "than this share of a flower disc at the first servo "
                                                                   "frame (then try another direction).")] = 0.5,
+              blind_sigma_mm: Annotated[float, typer.Option(help="...unless the map knows the target within this "
+                                                            "1-sigma (mm): then finish on the map's estimate "
+                                                            "(0: never; a hidden target is a failed try).")] = 2.5,
               source: Annotated[str, typer.Option(help="Measurements: 'estimator' (the real P(I,D): PoseNet + depth "
                                                        "uplift on exact-teacher masks), 'student' (P(I,D) on the "
                                                        "YOLO student's detections) or 'oracle' (simulated: truth + noise).")] = "estimator") -> None:
@@ -60,7 +63,7 @@ def pollinate(scene: Annotated[Path, typer.Argument(help="Scene folder (gaussian
             est = EstimatorSource(detector="exact" if source == "estimator" else "student")
         doc = pollinate_runs(scene, robot, runs, searches, seed, out, width, height, max_frames, time_budget,
                              faults, displacement, sway, progress=lambda m: console.print(m), estimator=est,
-                             min_visible_fraction=min_visible_fraction)
+                             min_visible_fraction=min_visible_fraction, blind_max_sigma_p_m=blind_sigma_mm / 1000.0)
     except FlopeError as e:
         console.print(f"[red]error:[/red] {e}")
         raise typer.Exit(2)

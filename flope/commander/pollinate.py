@@ -53,7 +53,8 @@ def pollinate_runs(scene_path: Path, robot: str = "ur5", runs: int = 5, searches
                    out: Path | None = None, width: int = 640, height: int = 360, max_frames: int = 400,
                    time_budget_s: float = 1200.0, faults: bool = True, displacement: bool = True,
                    sway_m: float = 0.0015, progress: Callable[[str], None] | None = None,
-                   estimator: Callable | None = None, min_visible_fraction: float | None = None) -> dict:
+                   estimator: Callable | None = None, min_visible_fraction: float | None = None,
+                   blind_max_sigma_p_m: float | None = None) -> dict:
     """``runs`` runs per search strategy; returns {"config", "results": {label: {...}}}."""
     scene = load_scene(scene_path)
     wc = WorldConfig(width=width, height=height, sway_amp_m=sway_m, displacement=displacement)
@@ -61,6 +62,8 @@ def pollinate_runs(scene_path: Path, robot: str = "ur5", runs: int = 5, searches
     cfg = CommanderConfig(max_frames=max_frames, time_budget_s=time_budget_s, faults=fc)
     if min_visible_fraction is not None:
         cfg = replace(cfg, min_visible_fraction=min_visible_fraction)
+    if blind_max_sigma_p_m is not None:
+        cfg = replace(cfg, blind_max_sigma_p_m=blind_max_sigma_p_m)
     results = {}
     t0 = time.perf_counter()
     for search in searches:

@@ -76,6 +76,11 @@ class CommanderConfig:
     # the approach side (its estimate is then biased by cm, and the tip would hit the leaf):
     # the arm gives that flower up instead of rubbing a leaf. 0 disables the check.
     min_visible_fraction: float = 0.5
+    # ... unless the map already knows the flower this well (largest 1-sigma of its track's
+    # position, from the earlier views): then the close view is not trusted, and the tip goes
+    # straight to the map's estimate ("blind" finish; also when the close view loses the
+    # target). 0 disables: a hidden target is a failed try.
+    blind_max_sigma_p_m: float = 0.0025
     flower_radius_m: float = 0.0149
     check_front: bool = True
     press_m: float = 0.001
@@ -123,6 +128,7 @@ class _ArmCtx:
     pending_q: np.ndarray | None = None
     no_view: int = 0
     vis_checked: bool = False
+    blind: bool = False
     visible_fraction: float = float("nan")
     approach_err_mm: float = float("nan")   # simulation scoring only: map estimate at the approach vs truth
 
@@ -369,6 +375,7 @@ class Commander:
         c.approach_err_mm = float(np.linalg.norm(truth[mt][0] - c.live) * 1000) if mt in truth else float("nan")
         c.steps = c.lost = 0
         c.vis_checked = False
+        c.blind = False
         c.visible_fraction = float("nan")
         c.sm.on("reached", c.clock)
 
@@ -404,6 +411,8 @@ class Commander:
             expected = np.pi * (frame.K[0, 0] * self.cfg.flower_radius_m / z_live) ** 2
             c.visible_fraction = area / expected
             if c.visible_fraction < self.cfg.min_visible_fraction:
+                if self._blind_finish(c, tr, "target occluded from the approach"):
+                    return
                 self._failed_try(c, "target occluded from the approach", visible_fraction=round(c.visible_fraction, 3))
                 return
             # the camera should now see the flower's front; a close live view of its back means
@@ -414,6 +423,8 @@ class Commander:
                 self._failed_try(c, "target seen from behind")
                 return
         if best is None:
+            if c.steps == 1 and self._blind_finish(c, tr, "target hidden from the approach"):
+                return
             c.lost += 1
             if c.lost > self.cfg.servo_max_lost or c.steps > self.cfg.servo_max_steps:
                 self._failed_try(c, "target lost", "lost")
@@ -445,6 +456,34 @@ class Commander:
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
+
+    def _blind_finish(self, c: _ArmCtx, tr, why: str) -> bool:
+        """The close view does not show the target well enough to steer on, but the map knows
+        it within ``blind_max_sigma_p_m``: move the tip straight to the map's estimate (the
+        one the approach aimed at, before this view was fused) along the approach direction,
+        facing-corrected. Returns False (nothing done) when the map is not that sure or the
+        goal is out of reach."""
+        lim = self.cfg.blind_max_sigma_p_m
+        if lim <= 0 or tr is None or tr.sigma_p_m > lim or c.live is None:
+            return False
+        d = -tr.facing_world
+        d_use = c.approach_dir if np.dot(d, c.approach_dir) < np.cos(np.radians(self.cfg.facing_correction_cone_deg)) \
+            else (c.approach_dir + d) / np.linalg.norm(c.approach_dir + d)
+        for dd in (d_use, c.approach_dir):
+            dd = dd / np.linalg.norm(dd)
+            q = c.arm.solve_tip(c.live + self.cfg.press_m * dd, dd, q0=c.arm.q, max_candidates=1, keep_twist=True)
+            if q is not None:
+                break
+        if q is None:
+            return False
+        c.approach_dir = dd
+        c.blind = True
+        self.events.append({"t": c.clock, "arm": c.arm.name, "event": why + ": blind finish on the map estimate",
+                            "track": c.target, "sigma_p_mm": round(tr.sigma_p_m * 1000, 2),
+                            "visible_fraction": round(float(c.visible_fraction), 3)})
+        self._move(c, q, target=c.target)
+        c.sm.on("contact", c.clock)
+        return True
 
     def _failed_try(self, c: _ArmCtx, event: str, transition: str = "unreachable", **info) -> None:
         """This try at the target failed (logged): its approach direction is blocked for the
@@ -489,6 +528,7 @@ class Commander:
                               "track_facing_err_deg": float(np.degrees(np.arccos(np.clip(
                                   tr.facing_world @ truth[mt][1][:, 2], -1, 1)))) if mt in truth else float("nan"),
                               "failed_tries_before": self.failed_tries.get(c.target, 0),
+                              "blind": bool(c.blind),
                               # perception vs control: the live estimate steered to, against the true centre
                               "live_err_mm": float(np.linalg.norm(P[k] - c.live) * 1000) if c.live is not None else float("nan"),
                               "track_err_mm": float(np.linalg.norm(truth[mt][0] - tr.position_world) * 1000) if mt in truth else float("nan")})

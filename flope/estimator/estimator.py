@@ -135,6 +135,11 @@ class EstimatorConfig:
     orientation: str = "depth+net"       # "net": PoseNet only; "depth+net": petal-plane normal from the depth
     plane_max_planarity: float = 0.2     # λ_min/λ_mid above this: the plane fit is not trusted
     plane_rot_sigma_deg: float = 4.0     # facing error of the plane fit (default-plant val views: mean 3.8°)
+    # the flower origin (top of the pistil) stands this far in front of the depth surface the
+    # uplift reads (petals and dome around the centre pixel): the depth-valid point is moved by
+    # it along the estimated facing. Calibrated on close views of the training plant (44 views
+    # along the facing at 7-10 cm, unhidden flowers: mean z error +1.36 mm without it)
+    origin_offset_m: float = 0.0013
     cup_min_m: float = 5e-5              # petal-cup strength (m) from which the depth decides front / back (tuned on default-plant val views)
 
 
@@ -241,6 +246,8 @@ class Estimator:
                         nrm = pf.normal if float(pf.normal @ z_net) >= 0 else -pf.normal
                     R_c = _min_rotation(z_net, nrm) @ R_cam[i]
                     o_src, rot_sigma = "depth+net", cfg.plane_rot_sigma_deg
+            if valid and cfg.origin_offset_m:
+                x_cam = x_cam + cfg.origin_offset_m * R_c[:, 2]
             R_w = T[:3, :3] @ R_c
             out.append(FlowerMeasurement(
                 box_xyxy=boxes[i], score=float(scores[i]), center_px=use[i], center_px_detector=centers_det[i],

@@ -152,12 +152,14 @@ class PositionKF:
 
     def to_json(self) -> dict:
         return {"x": self.x.tolist(), "P": self.P.tolist(), "n_updates": self.n_updates,
-                "n_rejected": self.n_rejected, "consecutive_rejects": self.consecutive_rejects}
+                "n_rejected": self.n_rejected, "consecutive_rejects": self.consecutive_rejects,
+                "q_m2_per_s": self.q_m2_per_s}
 
     @classmethod
     def from_json(cls, d: dict) -> "PositionKF":
+        kw = {"q_m2_per_s": float(d["q_m2_per_s"])} if "q_m2_per_s" in d else {}
         return cls(np.asarray(d["x"], float), np.asarray(d["P"], float), n_updates=int(d["n_updates"]),
-                   n_rejected=int(d["n_rejected"]), consecutive_rejects=int(d["consecutive_rejects"]))
+                   n_rejected=int(d["n_rejected"]), consecutive_rejects=int(d["consecutive_rejects"]), **kw)
 
 
 # --------------------------------------------------------------------------- rotations

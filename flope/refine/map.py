@@ -61,6 +61,14 @@ class MapConfig:
     # Commander does not go back to a flower it has done
     pollinated_merge_dist_m: float = 0.015
     visible_depth_range_m: tuple[float, float] = (0.08, 0.45)
+    # position model: the flower's rest centre drifts as a slow random walk of this rate (a push
+    # by the arm is a jump: the filter's reset after repeated outliers, or a new track); its sway
+    # about the rest centre (bounded, seconds-periodic) is not a drift but adds this 1-sigma
+    # per axis to every measurement's covariance. (The earlier model, a 1 mm/√s random walk and
+    # no sway term, let a track seen every ~10 s never get below ~4 mm: UR5 runs gave up half
+    # the flowers as never ready.)
+    position_q_m2_per_s: float = 0.0002 ** 2
+    sway_sigma_m: float = 0.001
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -157,7 +165,8 @@ class FlowerMap:
 
     # ------------------------------------------------------------------ update
     def _new_track(self, m: MeasurementLike, t: float, view_dir: np.ndarray | None) -> FlowerTrack:
-        tr = FlowerTrack(self.next_id, PositionKF.from_measurement(m.position_world, m.cov_position_world),
+        tr = FlowerTrack(self.next_id, PositionKF.from_measurement(m.position_world, self._meas_cov(m),
+                                                                   q_m2_per_s=self.config.position_q_m2_per_s),
                          make_rotation_filter(self.config.rotation_filter, np.asarray(m.R_world_flower, float),
                                               float(m.rot_sigma_rad)), born_t=t, last_t=t)
         if view_dir is not None:
@@ -220,7 +229,7 @@ class FlowerMap:
                 for b, tr in enumerate(active):
                     if np.linalg.norm(z - tr.pos.x) > cfg.max_assoc_dist_m:
                         continue
-                    d2 = tr.pos.mahalanobis2(z, np.asarray(m.cov_position_world, float))
+                    d2 = tr.pos.mahalanobis2(z, self._meas_cov(m))
                     if d2 <= cfg.gate_chi2:
                         C[a, b] = d2 + (0.0 if tr.status == CONFIRMED else 0.5)
             rows, cols = linear_sum_assignment(C)
@@ -264,7 +273,7 @@ class FlowerMap:
                     used_tracks.add(tr.id)
                 continue
             if bool(m.depth_valid):
-                tr.pos.update(np.asarray(m.position_world, float), np.asarray(m.cov_position_world, float))
+                tr.pos.update(np.asarray(m.position_world, float), self._meas_cov(m))
             tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
             tr.hits += 1
             tr.consecutive_misses = 0
@@ -295,6 +304,12 @@ class FlowerMap:
         if self.autosave_path is not None:
             self.save(self.autosave_path)
         return pairs
+
+    def _meas_cov(self, m: MeasurementLike) -> np.ndarray:
+        """The measurement's position covariance (world) plus the sway variance."""
+        c = np.asarray(m.cov_position_world, float)
+        s2 = self.config.sway_sigma_m ** 2
+        return c + s2 * np.eye(3) if s2 > 0 else c
 
     def _merge_duplicates(self) -> None:
         conf = [t for t in self.active()]
