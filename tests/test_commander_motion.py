@@ -114,13 +114,17 @@ def test_blind_finish_only_when_the_map_is_sure(ur5):
     q_home = ur5.q.copy()
     tip = ur5.fk_tip()
     goal = tip[:3, 3] + 0.05 * tip[:3, 2]
-    for sigma, expect in ((0.005, False), (0.002, True)):
+    face = -tip[:3, 2]
+    side = np.cross(face, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    tilted = np.cos(np.radians(60)) * face + np.sin(np.radians(60)) * side   # the close view disagrees by 60°
+    for sigma, live, expect in ((0.005, None, False), (0.002, tilted, False), (0.002, face, True)):
         ur5.q = q_home.copy()
         c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
         c.sm.state, c.target, c.live = State.SERVO, 3, goal.copy()
         c.approach_dir = tip[:3, 2].copy()
         tr = SimpleNamespace(sigma_p_m=sigma, facing_world=-tip[:3, 2])
-        assert com._blind_finish(c, tr, "target occluded from the approach") is expect
+        assert com._blind_finish(c, tr, "target occluded from the approach", live) is expect
         assert c.blind is expect
         if expect:
             assert c.sm.state == State.RUB

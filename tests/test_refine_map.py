@@ -58,6 +58,34 @@ def test_track_of_a_pollinated_flower_seen_again_joins_it(rng):
     assert len(fmap.ready_unpollinated()) == 1
 
 
+def test_pollinated_flower_pushed_away_is_followed_not_redone(rng):
+    """The arm pushes a pollinated flower 2 cm: views that see its old place empty and a flower
+    2 cm off move the pollinated track there instead of making a new target of it."""
+    from flope.geometry.camera import PinholeCamera
+
+    cam = PinholeCamera(640, 360, 450.0, 450.0, 319.5, 179.5)
+    T = np.eye(4)                                  # camera at the origin looking along +z
+    p, q = np.array([0.0, 0.0, 0.3]), np.array([0.02, 0.0, 0.3])
+    fmap = FlowerMap(MapConfig())
+    for k in range(8):
+        fmap.update([meas(p, [0, 0, -1], rng, sigma=0.001)], float(k), camera=cam, world_from_camera=T)
+    (done,) = fmap.confirmed()
+    fmap.mark_pollinated(done.id)
+    for k in range(8, 20):
+        fmap.update([meas(q, [0, 0, -1], rng, sigma=0.001)], float(k), camera=cam, world_from_camera=T)
+    assert fmap.ready_unpollinated() == []
+    assert [t.id for t in fmap.active()] == [done.id]
+    assert np.linalg.norm(fmap.tracks[done.id].position_world - q) < 0.004
+    # without the misses (no camera: nothing says the old place is empty) a flower 2 cm off is its own
+    fmap2 = FlowerMap(MapConfig())
+    for k in range(8):
+        fmap2.update([meas(p, [0, 0, -1], rng, sigma=0.001)], float(k))
+    fmap2.mark_pollinated(fmap2.confirmed()[0].id)
+    for k in range(8, 20):
+        fmap2.update([meas(q, [0, 0, -1], rng, sigma=0.001)], float(k))
+    assert len(fmap2.ready_unpollinated()) == 1
+
+
 def test_one_measurement_per_track_per_frame(rng):
     fmap = FlowerMap(MapConfig())
     p = np.array([0.0, 0.0, 0.5])

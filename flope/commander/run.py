@@ -78,9 +78,13 @@ class CommanderConfig:
     min_visible_fraction: float = 0.5
     # ... unless the map already knows the flower this well (largest 1-sigma of its track's
     # position, from the earlier views): then the close view is not trusted, and the tip goes
-    # straight to the map's estimate ("blind" finish; also when the close view loses the
-    # target). 0 disables: a hidden target is a failed try.
+    # straight to the map's estimate ("blind" finish). 0 disables: a hidden target is a failed try.
     blind_max_sigma_p_m: float = 0.0025
+    blind_max_facing_disagreement_deg: float = 30.0
+    # ... and only when the close view's (biased, partial) estimate is within this of the map's:
+    # a larger gap means the map is the one that is off (a target the close view does not see
+    # at all is not finished blind: measured, those missed by up to 14 mm)
+    blind_max_disagreement_m: float = 0.008
     flower_radius_m: float = 0.0149
     check_front: bool = True
     press_m: float = 0.001
@@ -410,21 +414,21 @@ class Commander:
             c.vis_checked = True
             expected = np.pi * (frame.K[0, 0] * self.cfg.flower_radius_m / z_live) ** 2
             c.visible_fraction = area / expected
-            if c.visible_fraction < self.cfg.min_visible_fraction:
-                if self._blind_finish(c, tr, "target occluded from the approach"):
-                    return
-                self._failed_try(c, "target occluded from the approach", visible_fraction=round(c.visible_fraction, 3))
-                return
             # the camera should now see the flower's front; a close live view of its back means
-            # the track's facing is flipped and the tip would come from behind
+            # the track's facing is flipped and the tip would come from behind (checked first:
+            # a blind finish must not come from behind either)
             to_cam = T[:3, 3] - best
             face = np.asarray(best_m.R_world_flower, float)[:, 2]
             if self.cfg.check_front and float(face @ to_cam) < -0.3 * float(np.linalg.norm(to_cam)):
                 self._failed_try(c, "target seen from behind")
                 return
-        if best is None:
-            if c.steps == 1 and self._blind_finish(c, tr, "target hidden from the approach"):
+            if c.visible_fraction < self.cfg.min_visible_fraction:
+                if float(np.linalg.norm(best - c.live)) <= self.cfg.blind_max_disagreement_m and \
+                        self._blind_finish(c, tr, "target occluded from the approach", face):
+                    return
+                self._failed_try(c, "target occluded from the approach", visible_fraction=round(c.visible_fraction, 3))
                 return
+        if best is None:
             c.lost += 1
             if c.lost > self.cfg.servo_max_lost or c.steps > self.cfg.servo_max_steps:
                 self._failed_try(c, "target lost", "lost")
@@ -457,15 +461,20 @@ class Commander:
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
 
-    def _blind_finish(self, c: _ArmCtx, tr, why: str) -> bool:
+    def _blind_finish(self, c: _ArmCtx, tr, why: str, live_facing: np.ndarray | None = None) -> bool:
         """The close view does not show the target well enough to steer on, but the map knows
         it within ``blind_max_sigma_p_m``: move the tip straight to the map's estimate (the
         one the approach aimed at, before this view was fused) along the approach direction,
-        facing-corrected. Returns False (nothing done) when the map is not that sure or the
-        goal is out of reach."""
+        facing-corrected. Returns False (nothing done) when the map is not that sure, when the
+        close view's facing (``live_facing``, if any) disagrees with the map's by more than
+        ``blind_max_facing_disagreement_deg``, or when the goal is out of reach."""
         lim = self.cfg.blind_max_sigma_p_m
         if lim <= 0 or tr is None or tr.sigma_p_m > lim or c.live is None:
             return False
+        if live_facing is not None:
+            cos = float(np.dot(live_facing, tr.facing_world)) / max(float(np.linalg.norm(live_facing)), 1e-12)
+            if cos < np.cos(np.radians(self.cfg.blind_max_facing_disagreement_deg)):
+                return False
         d = -tr.facing_world
         d_use = c.approach_dir if np.dot(d, c.approach_dir) < np.cos(np.radians(self.cfg.facing_correction_cone_deg)) \
             else (c.approach_dir + d) / np.linalg.norm(c.approach_dir + d)

@@ -30,7 +30,8 @@ Per detected flower (one :class:`FlowerMeasurement` each):
    own estimate is kept in ``R_camera_flower_net``.
 
 Uncertainty (for the filter): ``position_cov_camera`` propagates a pixel error of the centre
-(``sigma_center_px``) and a depth error ``sqrt(σ_D405(z)² + sigma_depth_bias_m²)`` (σ_D405 from
+(``sigma_center_px``) and a depth error ``sqrt(σ_D405(z)² + σ_b²)``, σ_b = ``sigma_depth_bias_m`` +
+``sigma_depth_bias_oblique_m`` · (1 − |cos θ|) for a view ray at θ from the facing (σ_D405 from
 :class:`flope.views.DepthSensorConfig`); size-based positions get ``size_rel_sigma`` × z in depth.
 ``rot_sigma_deg``: a per-flower facing-direction error scale, the model's calibrated median
 validation error (from its JSON), scaled up for small masks (fewer pixels, less detail).
@@ -129,17 +130,26 @@ class EstimatorConfig:
     flower_radius_m: float = 0.0149
     size_rel_sigma: float = 0.2
     sigma_center_px: float = 3.0         # at 1280×720; scaled with image width
-    sigma_depth_bias_m: float = 0.003
+    # depth error beyond the sensor's: sigma_depth_bias_m + sigma_depth_bias_oblique_m·(1 − |cos θ|),
+    # θ between the view ray and the facing. Measured on the training plant's validation render
+    # (60 views, unhidden depth-valid flowers): views within 30° of the facing 0.5-0.8 mm rms,
+    # oblique ones 4-6 mm (the ray meets stamens and cupped petals first). The covariance the
+    # filter gets, so it trusts straight-on views most.
+    sigma_depth_bias_m: float = 0.0006
+    sigma_depth_bias_oblique_m: float = 0.006
     min_score: float = 0.0
     rot_sigma_deg: float | None = None   # None: from the model's validation metrics (median error)
     orientation: str = "depth+net"       # "net": PoseNet only; "depth+net": petal-plane normal from the depth
     plane_max_planarity: float = 0.2     # λ_min/λ_mid above this: the plane fit is not trusted
     plane_rot_sigma_deg: float = 4.0     # facing error of the plane fit (default-plant val views: mean 3.8°)
-    # the flower origin (top of the pistil) stands this far in front of the depth surface the
-    # uplift reads (petals and dome around the centre pixel): the depth-valid point is moved by
-    # it along the estimated facing. Calibrated on close views of the training plant (44 views
-    # along the facing at 7-10 cm, unhidden flowers: mean z error +1.36 mm without it)
+    # in a view along the flower's facing (within origin_offset_max_deg: the servo's close
+    # views) the centre pixels read the dome and stamens, this far behind the flower origin
+    # (the pistil top): the depth-valid point is moved by it along the estimated facing.
+    # Calibrated on close views of the training plant (88 views within 15° of the facing at
+    # 7-10 cm, unhidden flowers: z error +1.36 mm without it, +0.07 mm with it); oblique views
+    # read other surfaces and are left as they are (the offset made them worse)
     origin_offset_m: float = 0.0013
+    origin_offset_max_deg: float = 30.0
     cup_min_m: float = 5e-5              # petal-cup strength (m) from which the depth decides front / back (tuned on default-plant val views)
 
 
@@ -246,8 +256,14 @@ class Estimator:
                         nrm = pf.normal if float(pf.normal @ z_net) >= 0 else -pf.normal
                     R_c = _min_rotation(z_net, nrm) @ R_cam[i]
                     o_src, rot_sigma = "depth+net", cfg.plane_rot_sigma_deg
-            if valid and cfg.origin_offset_m:
-                x_cam = x_cam + cfg.origin_offset_m * R_c[:, 2]
+            if valid:
+                ray = x_cam / max(float(np.linalg.norm(x_cam)), 1e-12)
+                cos_view = float(-R_c[:, 2] @ ray)      # 1: the camera looks straight at the flower's front
+                if cfg.sigma_depth_bias_oblique_m:
+                    s_b = cfg.sigma_depth_bias_m + cfg.sigma_depth_bias_oblique_m * (1.0 - min(abs(cos_view), 1.0))
+                    cov = point_covariance(use[i], z, K, sigma_px, float(np.hypot(sensor.sigma_m(z), s_b)))
+                if cfg.origin_offset_m and cos_view >= np.cos(np.radians(cfg.origin_offset_max_deg)):
+                    x_cam = x_cam + cfg.origin_offset_m * R_c[:, 2]
             R_w = T[:3, :3] @ R_c
             out.append(FlowerMeasurement(
                 box_xyxy=boxes[i], score=float(scores[i]), center_px=use[i], center_px_detector=centers_det[i],

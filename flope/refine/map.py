@@ -60,6 +60,11 @@ class MapConfig:
     # flower diameter, >= 2 cm, apart): merged into it whatever the covariances say, so the
     # Commander does not go back to a flower it has done
     pollinated_merge_dist_m: float = 0.015
+    # a pollinated track that views keep missing (it is in view, nothing there: the arm pushed
+    # the flower) takes a new track this close as the same flower, moved: the track follows it
+    # (clusters on the default plant keep flowers >= 3 cm apart)
+    displaced_merge_dist_m: float = 0.025
+    displaced_after_misses: int = 2
     visible_depth_range_m: tuple[float, float] = (0.08, 0.45)
     # position model: the flower's rest centre drifts as a slow random walk of this rate (a push
     # by the arm is a jump: the filter's reset after repeated outliers, or a new track); its sway
@@ -290,7 +295,11 @@ class FlowerMap:
         # --- misses
         if camera is not None and world_from_camera is not None:
             for tr in active:
-                if tr.id in used_tracks or tr.pollinated:
+                if tr.id in used_tracks:
+                    continue
+                if tr.pollinated:   # never dropped; its misses tell that the flower moved
+                    if self._visible(tr, camera, world_from_camera, depth):
+                        tr.consecutive_misses += 1
                     continue
                 if self._visible(tr, camera, world_from_camera, depth):
                     tr.misses += 1
@@ -318,8 +327,15 @@ class FlowerMap:
                 if a.status == DROPPED or b.status == DROPPED:
                     continue
                 d = float(np.linalg.norm(a.pos.x - b.pos.x))
-                if (a.pollinated or b.pollinated) and d < self.config.pollinated_merge_dist_m:
-                    self._absorb(*((a, b) if a.pollinated else (b, a)))
+                if a.pollinated or b.pollinated:
+                    keep, drop = (a, b) if a.pollinated else (b, a)
+                    moved = keep.consecutive_misses >= self.config.displaced_after_misses and not drop.pollinated
+                    if d < self.config.pollinated_merge_dist_m or (moved and d < self.config.displaced_merge_dist_m):
+                        if moved and drop.last_t >= keep.last_t:
+                            keep.pos, keep.rot = drop.pos, drop.rot   # the flower is where it is seen now
+                            keep.consecutive_misses = 0
+                            keep.last_t = drop.last_t
+                        self._absorb(keep, drop)
                 elif d < self.config.merge_dist_m and a.pos.mahalanobis2(b.pos.x, b.pos.P) < self.config.gate_chi2:
                     self._absorb(*((a, b) if a.hits >= b.hits else (b, a)))
 
