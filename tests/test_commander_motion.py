@@ -134,3 +134,30 @@ def test_blind_finish_only_when_the_map_is_sure(ur5):
         else:
             assert c.sm.state == State.SERVO and not moved
     ur5.q = q_home
+
+
+def test_blind_finish_waits_for_a_second_try_when_another_direction_is_left(ur5):
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine
+
+    tip = ur5.fk_tip()
+    goal = tip[:3, 3] + 0.08 * tip[:3, 2]
+    tr = SimpleNamespace(position_world=goal, facing_world=-tip[:3, 2], sigma_p_m=0.001)
+    c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
+    c.target, c.approach_dir = 5, tip[:3, 2].copy()
+    com = Commander.__new__(Commander)
+    com.blocked, com.failed_tries = {}, {}
+    com.cfg = CommanderConfig(blind_when="second")
+    assert not com._last_try(c, tr)                  # tilted directions are still open
+    assert not com._blind_allowed(c, tr)
+    com.failed_tries[5] = 1                          # one try from another direction failed
+    assert com._blind_allowed(c, tr)
+    com.cfg = CommanderConfig(blind_when="last")
+    assert not com._blind_allowed(c, tr)
+    com.failed_tries[5] = 2                          # this is the third and last try
+    assert com._blind_allowed(c, tr)
+    com.failed_tries[5] = 0
+    com.cfg = CommanderConfig(blind_when="first")
+    assert com._blind_allowed(c, tr)

@@ -85,6 +85,11 @@ class CommanderConfig:
     # a larger gap means the map is the one that is off (a target the close view does not see
     # at all is not finished blind: measured, those missed by up to 14 mm)
     blind_max_disagreement_m: float = 0.008
+    # when: "second" = from the second try at the flower on, or on the first when no other
+    # approach direction is left for this arm (a sighted finish from another direction succeeds
+    # far more often than a blind one: try one first); "last" = only on the flower's last try
+    # (``max_tries_per_track`` reached, or no other direction left); "first" = at once
+    blind_when: str = "second"
     flower_radius_m: float = 0.0149
     check_front: bool = True
     press_m: float = 0.001
@@ -175,6 +180,8 @@ class Commander:
                  log: "RunLog | None" = None):
         self.world = world
         self.cfg = config or CommanderConfig()
+        if self.cfg.blind_when not in ("first", "second", "last"):
+            raise ValueError(f"CommanderConfig.blind_when must be 'first', 'second' or 'last', got {self.cfg.blind_when!r}")
         self.rng = np.random.default_rng(seed)
         self.source = source if source is not None else OracleNoisyEstimator(OracleNoiseConfig(), seed=seed)
         self.map = fmap or FlowerMap(MapConfig())
@@ -423,7 +430,8 @@ class Commander:
                 self._failed_try(c, "target seen from behind")
                 return
             if c.visible_fraction < self.cfg.min_visible_fraction:
-                if float(np.linalg.norm(best - c.live)) <= self.cfg.blind_max_disagreement_m and \
+                if self._blind_allowed(c, tr) and \
+                        float(np.linalg.norm(best - c.live)) <= self.cfg.blind_max_disagreement_m and \
                         self._blind_finish(c, tr, "target occluded from the approach", face):
                     return
                 self._failed_try(c, "target occluded from the approach", visible_fraction=round(c.visible_fraction, 3))
@@ -460,6 +468,20 @@ class Commander:
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
+
+    def _blind_allowed(self, c: _ArmCtx, tr) -> bool:
+        w = self.cfg.blind_when
+        if w == "first" or (w == "second" and self.failed_tries.get(c.target, 0) >= 1):
+            return True
+        return self._last_try(c, tr)
+
+    def _last_try(self, c: _ArmCtx, tr) -> bool:
+        """Would failing this try end the attempts at the flower (for this arm)?"""
+        if tr is None or self.failed_tries.get(c.target, 0) + 1 >= self.cfg.max_tries_per_track:
+            return True
+        blocked = list(self.blocked.get(c.target, ())) + [np.asarray(c.approach_dir, float)]
+        return plan_pollination(c.arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
+                                self.cfg.approach_tilts_deg, blocked, self.cfg.blocked_cone_deg) is None
 
     def _blind_finish(self, c: _ArmCtx, tr, why: str, live_facing: np.ndarray | None = None) -> bool:
         """The close view does not show the target well enough to steer on, but the map knows

@@ -336,7 +336,7 @@ class FlowerMap:
                             keep.consecutive_misses = 0
                             keep.last_t = drop.last_t
                         self._absorb(keep, drop)
-                elif d < self.config.merge_dist_m and a.pos.mahalanobis2(b.pos.x, b.pos.P) < self.config.gate_chi2:
+                elif d < self.config.merge_dist_m:   # centres of two flowers are >= 2 cm apart: one flower
                     self._absorb(*((a, b) if a.hits >= b.hits else (b, a)))
 
     @staticmethod
