@@ -85,11 +85,13 @@ class CommanderConfig:
     # a larger gap means the map is the one that is off (a target the close view does not see
     # at all is not finished blind: measured, those missed by up to 14 mm)
     blind_max_disagreement_m: float = 0.008
-    # when: "second" = from the second try at the flower on, or on the first when no other
-    # approach direction is left for this arm (a sighted finish from another direction succeeds
-    # far more often than a blind one: try one first); "last" = only on the flower's last try
-    # (``max_tries_per_track`` reached, or no other direction left); "first" = at once
-    blind_when: str = "second"
+    # when: "first" = at the first hidden view; "second" = from the second try at the flower on,
+    # or on the first when no other approach direction is left for this arm (try a sighted
+    # finish from another direction first); "last" = only on the flower's last try
+    # (``max_tries_per_track`` reached, or no other direction left). "second" measured no more
+    # successful and fewer attempts on the UR5 (README, Table II): the other direction is
+    # mostly hidden too, and the retries cost attempts
+    blind_when: str = "first"
     flower_radius_m: float = 0.0149
     check_front: bool = True
     press_m: float = 0.001
