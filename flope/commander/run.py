@@ -448,11 +448,7 @@ class Commander:
         c.live = best
         c.lost = 0
         d_planned = c.approach_dir.copy()
-        d = -tr.facing_world if tr is not None else c.approach_dir
-        # keep the approach direction chosen for reachability, corrected by the refined facing
-        d = c.approach_dir if np.dot(d, c.approach_dir) < np.cos(np.radians(self.cfg.facing_correction_cone_deg)) else \
-            (c.approach_dir + d) / np.linalg.norm(c.approach_dir + d)
-        c.approach_dir = d / np.linalg.norm(d)
+        c.approach_dir = self._facing_corrected(c.approach_dir, tr)
         c.standoff *= (1.0 - self.cfg.servo_gain)
         contact = c.standoff < self.cfg.contact_m or c.steps >= self.cfg.servo_max_steps
         along = self.cfg.press_m if contact else -c.standoff
@@ -470,6 +466,17 @@ class Commander:
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
+
+    def _facing_corrected(self, approach_dir: np.ndarray, tr) -> np.ndarray:
+        """The approach direction chosen for reachability, turned halfway toward the track's
+        refined −facing when they are within ``facing_correction_cone_deg`` (unit vector)."""
+        if tr is None:
+            return approach_dir / np.linalg.norm(approach_dir)
+        d = -tr.facing_world
+        if np.dot(d, approach_dir) < np.cos(np.radians(self.cfg.facing_correction_cone_deg)):
+            return approach_dir / np.linalg.norm(approach_dir)
+        v = approach_dir + d
+        return v / np.linalg.norm(v)
 
     def _blind_allowed(self, c: _ArmCtx, tr) -> bool:
         w = self.cfg.blind_when
@@ -499,10 +506,7 @@ class Commander:
             cos = float(np.dot(live_facing, tr.facing_world)) / max(float(np.linalg.norm(live_facing)), 1e-12)
             if cos < np.cos(np.radians(self.cfg.blind_max_facing_disagreement_deg)):
                 return False
-        d = -tr.facing_world
-        d_use = c.approach_dir if np.dot(d, c.approach_dir) < np.cos(np.radians(self.cfg.facing_correction_cone_deg)) \
-            else (c.approach_dir + d) / np.linalg.norm(c.approach_dir + d)
-        for dd in (d_use, c.approach_dir):
+        for dd in (self._facing_corrected(c.approach_dir, tr), c.approach_dir):
             dd = dd / np.linalg.norm(dd)
             q = c.arm.solve_tip(c.live + self.cfg.press_m * dd, dd, q0=c.arm.q, max_candidates=1, keep_twist=True)
             if q is not None:
