@@ -53,6 +53,15 @@ def test_estimator_geometry_with_stub_orienter():
     expect = surface + est.config.origin_offset_m * a.facing_camera
     np.testing.assert_allclose(a.x_camera_m, expect, atol=1e-6)
     assert est.config.origin_offset_m > 0 and float(np.linalg.norm(a.x_camera_m)) < float(np.linalg.norm(surface))
+    # straight on (the stub faces the camera): the depth variance is the sensor's plus the small
+    # straight-on bias; an oblique view is trusted less
+    from flope.estimator.estimator import depth_bias_sigma_m
+
+    sensor = est.config.sensor.scaled_to(rgb.shape[1])
+    s_front = depth_bias_sigma_m(1.0, est.config)
+    assert a.position_cov_camera[2, 2] == pytest.approx(sensor.sigma_m(0.3) ** 2 + s_front ** 2, rel=1e-3)
+    assert s_front < depth_bias_sigma_m(np.cos(np.radians(60)), est.config) < depth_bias_sigma_m(0.0, est.config)
+    assert depth_bias_sigma_m(-1.0, est.config) == s_front
     est0 = Estimator(StubOrienter(), detector=lambda im: det,
                      config=EstimatorConfig(center_source="detector", orientation="net", origin_offset_m=0.0))
     np.testing.assert_allclose(est0(rgb, depth, K, T).measurements[0].x_camera_m, surface, atol=1e-6)

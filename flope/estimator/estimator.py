@@ -260,7 +260,7 @@ class Estimator:
                 ray = x_cam / max(float(np.linalg.norm(x_cam)), 1e-12)
                 cos_view = float(-R_c[:, 2] @ ray)      # 1: the camera looks straight at the flower's front
                 if cfg.sigma_depth_bias_oblique_m:
-                    s_b = cfg.sigma_depth_bias_m + cfg.sigma_depth_bias_oblique_m * (1.0 - min(abs(cos_view), 1.0))
+                    s_b = depth_bias_sigma_m(cos_view, cfg)
                     cov = point_covariance(use[i], z, K, sigma_px, float(np.hypot(sensor.sigma_m(z), s_b)))
                 if cfg.origin_offset_m and cos_view >= np.cos(np.radians(cfg.origin_offset_max_deg)):
                     x_cam = x_cam + cfg.origin_offset_m * R_c[:, 2]
@@ -280,6 +280,13 @@ class Estimator:
         a = apparent_radius_px(mask)
         f = 0.5 * (K[0, 0] + K[1, 1])
         return float(f * self.config.flower_radius_m / a) if np.isfinite(a) else float("nan")
+
+
+def depth_bias_sigma_m(cos_view: float, config: EstimatorConfig = EstimatorConfig()) -> float:
+    """1-sigma depth error beyond the sensor's for a flower whose facing is at θ from the view
+    ray (``cos_view`` = cos θ; the sign, front or back, does not matter): straight-on views read
+    the pistil and petals, oblique ones the stamens and cupped petals in front of them."""
+    return config.sigma_depth_bias_m + config.sigma_depth_bias_oblique_m * (1.0 - min(abs(float(cos_view)), 1.0))
 
 
 def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
