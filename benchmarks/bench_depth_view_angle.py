@@ -1,0 +1,80 @@
+"""Single-view position error of the estimator against the view angle and distance.
+
+On a rendered BOP dataset (exact-teacher masks, the committed PoseNet, depth uplift), for the
+unhidden (visib_fract >= 0.8) depth-valid flowers: the error of ``x_camera_m`` against the
+true flower origin, split into straight-on views (facing within 30° of the view ray) and
+oblique ones, by distance. Run twice in the same process: with the default estimator
+configuration and with the pistil offset switched off (``origin_offset_m = 0``), the baseline.
+These figures set ``EstimatorConfig.sigma_depth_bias_m`` / ``sigma_depth_bias_oblique_m``.
+
+    .venv/bin/python benchmarks/bench_depth_view_angle.py data/val_default2 --views 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from flope.dataset import BopDataset  # noqa: E402
+from flope.detect.teacher import ExactTeacher  # noqa: E402
+from flope.estimator import Estimator, EstimatorConfig  # noqa: E402
+
+BINS = ((0.07, 0.2), (0.2, 0.35), (0.35, 0.5))
+
+
+def errors(ds: BopDataset, n: int, config: EstimatorConfig) -> np.ndarray:
+    """Rows (z, lateral error, z error, |error| in m, view angle in degrees)."""
+    est = Estimator.default(config=config)
+    rows = []
+    for i in range(min(n, len(ds))):
+        v = ds[i]
+        det = ExactTeacher().label(v)
+        res = est.estimate(v.rgb, v.depth_m, v.K, np.eye(4), detections=det)
+        for m in res.measurements:
+            if not m.depth_valid:
+                continue
+            g = min(v.gts, key=lambda g: float(np.hypot(*(np.asarray(g.center_px) - m.center_px_detector))))
+            if g.visib_fract < 0.8:
+                continue
+            t = np.asarray(g.t_camera_flower_m, float).ravel()
+            e = m.x_camera_m - t
+            ang = float(np.degrees(np.arccos(np.clip(-np.asarray(g.R_camera_flower)[:, 2] @ (t / np.linalg.norm(t)), -1, 1))))
+            rows.append((m.depth_m, np.linalg.norm(e[:2]), e[2], np.linalg.norm(e), ang))
+    return np.array(rows, float).reshape(-1, 5)
+
+
+def report(a: np.ndarray, label: str) -> None:
+    print(f"\n{label}")
+    print("| view | z (m) | n | lateral rms (mm) | z error mean / rms (mm) | |error| median (mm) |")
+    print("|---|---|---|---|---|---|")
+    for front in (True, False):
+        for lo, hi in BINS:
+            s = a[(a[:, 0] >= lo) & (a[:, 0] < hi) & ((a[:, 4] < 30) == front)]
+            if len(s):
+                print(f"| {'straight-on' if front else 'oblique'} | {lo:.2f}-{hi:.2f} | {len(s)} | "
+                      f"{np.sqrt((s[:, 1] ** 2).mean()) * 1e3:.2f} | {s[:, 2].mean() * 1e3:+.2f} / "
+                      f"{np.sqrt((s[:, 2] ** 2).mean()) * 1e3:.2f} | {np.median(s[:, 3]) * 1e3:.2f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--views", type=int, default=60)
+    args = ap.parse_args()
+    ds = BopDataset(args.dataset)
+    base = errors(ds, args.views, EstimatorConfig(origin_offset_m=0.0))
+    new = errors(ds, args.views, EstimatorConfig())
+    report(base, "baseline: no pistil offset")
+    report(new, "default estimator (pistil offset in straight-on views)")
+    for a, name in ((base, "baseline"), (new, "default")):
+        print(f"{name}: |error| median {np.median(a[:, 3]) * 1e3:.2f} mm over {len(a)} flowers")
+    print(f"ratio default / baseline (median |error|): {np.median(new[:, 3]) / np.median(base[:, 3]):.3f}")
+
+
+if __name__ == "__main__":
+    main()
