@@ -132,9 +132,9 @@ class EstimatorConfig:
     sigma_center_px: float = 3.0         # at 1280×720; scaled with image width
     # depth error beyond the sensor's: sigma_depth_bias_m + sigma_depth_bias_oblique_m·(1 − |cos θ|),
     # θ between the view ray and the facing. Measured on the training plant's validation render
-    # (benchmarks/bench_depth_view_angle.py: 60 views, unhidden depth-valid flowers): views within 30° of the facing 0.5-0.8 mm rms,
-    # oblique ones 4-6 mm (the ray meets stamens and cupped petals first). The covariance the
-    # filter gets, so it trusts straight-on views most.
+    # (benchmarks/bench_depth_view_angle.py: 60 views, unhidden depth-valid flowers): views
+    # within 30° of the facing 0.5-0.8 mm rms, oblique ones 4-6 mm (the ray meets stamens and
+    # cupped petals first). The covariance the filter gets, so it trusts straight-on views most.
     sigma_depth_bias_m: float = 0.0006
     sigma_depth_bias_oblique_m: float = 0.006
     min_score: float = 0.0
