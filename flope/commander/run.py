@@ -447,25 +447,31 @@ class Commander:
             best = tr.position_world.copy()  # the filter's estimate, this frame's measurement fused in
         c.live = best
         c.lost = 0
-        d_planned = c.approach_dir.copy()
-        c.approach_dir = self._facing_corrected(c.approach_dir, tr)
         c.standoff *= (1.0 - self.cfg.servo_gain)
         contact = c.standoff < self.cfg.contact_m or c.steps >= self.cfg.servo_max_steps
-        along = self.cfg.press_m if contact else -c.standoff
-
-        def solve(d):
-            return c.arm.solve_tip(c.live + along * d, d, q0=c.arm.q, max_candidates=1, keep_twist=True)
-
-        q = solve(c.approach_dir)
-        if q is None and not np.allclose(c.approach_dir, d_planned):
-            # the facing correction turned the tip out of reach: keep the planned direction
-            c.approach_dir = d_planned
-            q = solve(c.approach_dir)
+        q = self._solve_goal(c, tr, self.cfg.press_m if contact else -c.standoff)
         if q is None:
             self._failed_try(c, "servo goal unreachable")
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
+
+    def _solve_goal(self, c: _ArmCtx, tr, along_m: float) -> np.ndarray | None:
+        """Joints with the tip at ``c.live + along_m · d`` pointing along d, d = the approach
+        direction facing-corrected (:meth:`_facing_corrected`), or the planned one when the
+        correction turned the tip out of reach; sets ``c.approach_dir`` to the d used. None:
+        neither is reachable (``c.approach_dir`` left at the planned direction)."""
+        d_planned = c.approach_dir.copy()
+        c.approach_dir = self._facing_corrected(d_planned, tr)
+
+        def solve(d):
+            return c.arm.solve_tip(c.live + along_m * d, d, q0=c.arm.q, max_candidates=1, keep_twist=True)
+
+        q = solve(c.approach_dir)
+        if q is None and not np.allclose(c.approach_dir, d_planned):
+            c.approach_dir = d_planned
+            q = solve(c.approach_dir)
+        return q
 
     def _facing_corrected(self, approach_dir: np.ndarray, tr) -> np.ndarray:
         """The approach direction chosen for reachability, turned halfway toward the track's
@@ -506,14 +512,9 @@ class Commander:
             cos = float(np.dot(live_facing, tr.facing_world)) / max(float(np.linalg.norm(live_facing)), 1e-12)
             if cos < np.cos(np.radians(self.cfg.blind_max_facing_disagreement_deg)):
                 return False
-        for dd in (self._facing_corrected(c.approach_dir, tr), c.approach_dir):
-            dd = dd / np.linalg.norm(dd)
-            q = c.arm.solve_tip(c.live + self.cfg.press_m * dd, dd, q0=c.arm.q, max_candidates=1, keep_twist=True)
-            if q is not None:
-                break
+        q = self._solve_goal(c, tr, self.cfg.press_m)
         if q is None:
             return False
-        c.approach_dir = dd
         c.blind = True
         self.events.append({"t": c.clock, "arm": c.arm.name, "event": why + ": blind finish on the map estimate",
                             "track": c.target, "sigma_p_mm": round(tr.sigma_p_m * 1000, 2),

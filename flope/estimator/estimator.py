@@ -235,14 +235,12 @@ class Estimator:
                     r = pixel_rays(use[i], K)
                     z = md.depth_m / float(np.linalg.norm(r))
                 x_cam = uplift(use[i], z, K, "z")
-                sig_z = float(np.hypot(sensor.sigma_m(z), cfg.sigma_depth_bias_m))
-                valid, src = True, md.source
+                valid, src = True, md.source   # its depth sigma needs the facing: below
             else:
                 z = self._depth_from_size(m_roi, K)
                 x_cam = uplift(use[i], z, K, "z") if np.isfinite(z) else np.full(3, np.nan)
                 sig_z = cfg.size_rel_sigma * z if np.isfinite(z) else np.inf
                 valid, src = False, "size"
-            cov = point_covariance(use[i], z, K, sigma_px, sig_z) if np.isfinite(z) else np.full((3, 3), np.inf)
             npx = float(m_roi.sum())
             rot_sigma = self._rot_sigma * float(np.clip(np.sqrt(2000.0 * px_scale ** 2 / max(npx, 1.0)), 1.0, 3.0))
             R_c, o_src = R_cam[i], "net"
@@ -259,11 +257,10 @@ class Estimator:
             if valid:
                 ray = x_cam / max(float(np.linalg.norm(x_cam)), 1e-12)
                 cos_view = float(-R_c[:, 2] @ ray)      # 1: the camera looks straight at the flower's front
-                if cfg.sigma_depth_bias_oblique_m:
-                    s_b = depth_bias_sigma_m(cos_view, cfg)
-                    cov = point_covariance(use[i], z, K, sigma_px, float(np.hypot(sensor.sigma_m(z), s_b)))
+                sig_z = float(np.hypot(sensor.sigma_m(z), depth_bias_sigma_m(cos_view, cfg)))
                 if cfg.origin_offset_m and cos_view >= np.cos(np.radians(cfg.origin_offset_max_deg)):
                     x_cam = x_cam + cfg.origin_offset_m * R_c[:, 2]
+            cov = point_covariance(use[i], z, K, sigma_px, sig_z) if np.isfinite(z) else np.full((3, 3), np.inf)
             R_w = T[:3, :3] @ R_c
             out.append(FlowerMeasurement(
                 box_xyxy=boxes[i], score=float(scores[i]), center_px=use[i], center_px_detector=centers_det[i],

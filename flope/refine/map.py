@@ -295,19 +295,16 @@ class FlowerMap:
         # --- misses
         if camera is not None and world_from_camera is not None:
             for tr in active:
-                if tr.id in used_tracks:
+                if tr.id in used_tracks or not self._visible(tr, camera, world_from_camera, depth):
                     continue
+                tr.consecutive_misses += 1
                 if tr.pollinated:   # never dropped; its misses tell that the flower moved
-                    if self._visible(tr, camera, world_from_camera, depth):
-                        tr.consecutive_misses += 1
                     continue
-                if self._visible(tr, camera, world_from_camera, depth):
-                    tr.misses += 1
-                    tr.consecutive_misses += 1
-                    if tr.status == TENTATIVE and tr.consecutive_misses >= cfg.drop_tentative_misses:
-                        tr.status = DROPPED
-                    elif tr.status == CONFIRMED and tr.consecutive_misses >= cfg.drop_confirmed_misses:
-                        tr.status = DROPPED
+                tr.misses += 1
+                if tr.status == TENTATIVE and tr.consecutive_misses >= cfg.drop_tentative_misses:
+                    tr.status = DROPPED
+                elif tr.status == CONFIRMED and tr.consecutive_misses >= cfg.drop_confirmed_misses:
+                    tr.status = DROPPED
         self._merge_duplicates()
         self.seq += 1
         if self.autosave_path is not None:
