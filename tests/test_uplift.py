@@ -88,3 +88,27 @@ def test_petal_plane_fit_recovers_a_tilted_plane():
     assert abs(abs(pf.normal @ n) - 1) < 1e-3
     # no valid depth: not valid, no crash
     assert not fit_petal_plane(np.zeros_like(depth), m, K).valid
+
+
+def test_petal_plane_trim_ignores_a_mask_bleeding_onto_the_leaf_behind():
+    """A student mask spills past the petals onto a leaf behind: the plain PCA plane tilts,
+    the trimmed refit (EstimatorConfig.plane_trim_m) recovers the petals' normal."""
+    from flope.pose.uplift import fit_petal_plane, pixel_rays
+
+    h, w = 240, 320
+    n = np.array([0.4, -0.1, -1.0])
+    n /= np.linalg.norm(n)
+    p0 = np.array([0.0, 0.0, 0.3])
+    yy, xx = np.mgrid[:h, :w]
+    r = pixel_rays(np.stack([xx, yy], -1).astype(float), K)
+    z_petals = (p0 @ n) / (r @ n)
+    z_leaf = np.full_like(z_petals, z_petals[120, 160] + 0.018)   # a leaf facing the camera, 1.8 cm behind
+    petals = _disc(h, w, c=(160, 120), r=30)
+    mask = _disc(h, w, c=(172, 120), r=34)        # the mask: the petals and a crescent of leaf
+    rng = np.random.default_rng(0)
+    depth = np.where(petals, z_petals, z_leaf) + rng.normal(0, 0.0003, z_petals.shape)
+    depth = np.where(mask, depth, 0).astype(np.float32)
+    err = lambda pf: np.degrees(np.arccos(min(1.0, abs(float(pf.normal @ n)))))  # noqa: E731
+    plain, trimmed = fit_petal_plane(depth, mask, K), fit_petal_plane(depth, mask, K, trim_m=0.003)
+    assert err(plain) > 4.0
+    assert trimmed.valid and err(trimmed) < 1.0 and trimmed.n_points < plain.n_points

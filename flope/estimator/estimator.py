@@ -141,6 +141,11 @@ class EstimatorConfig:
     rot_sigma_deg: float | None = None   # None: from the model's validation metrics (median error)
     orientation: str = "depth+net"       # "net": PoseNet only; "depth+net": petal-plane normal from the depth
     plane_max_planarity: float = 0.2     # λ_min/λ_mid above this: the plane fit is not trusted
+    # the plane is the RANSAC one with most depth points within plane_trim_m, refit on those
+    # (fit_petal_plane): a detector mask that spills onto the leaf behind no longer tilts it.
+    # Training plant validation render, student path (40 views): facing flips 36 -> 29 of 327,
+    # depth-oriented facing error mean 24.4° -> 18.3°; the exact-mask path unchanged (14 -> 15)
+    plane_trim_m: float = 0.003
     plane_rot_sigma_deg: float = 4.0     # facing error of the plane fit (default-plant val views: mean 3.8°)
     # in a view along the flower's facing (within origin_offset_max_deg: the servo's close
     # views) the centre pixels read the dome and stamens, this far behind the flower origin
@@ -245,7 +250,8 @@ class Estimator:
             rot_sigma = self._rot_sigma * float(np.clip(np.sqrt(2000.0 * px_scale ** 2 / max(npx, 1.0)), 1.0, 3.0))
             R_c, o_src = R_cam[i], "net"
             if cfg.orientation == "depth+net" and depth_m is not None and valid:
-                pf = fit_petal_plane(depth_m, masks[i], K, cfg.depth, boxes[i], max_planarity=cfg.plane_max_planarity)
+                pf = fit_petal_plane(depth_m, masks[i], K, cfg.depth, boxes[i], max_planarity=cfg.plane_max_planarity,
+                                     trim_m=cfg.plane_trim_m)
                 if pf.valid:
                     z_net = R_cam[i][:, 2]
                     if pf.cup_m >= cfg.cup_min_m and pf.cup_sign != 0:
