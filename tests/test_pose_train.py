@@ -101,3 +101,46 @@ def test_mask_warp_bends_but_keeps_the_flower():
         d = [2 * (m & w).sum() / (m.sum() + w.sum()) for w in (warp_mask_smooth(m, rng, amp) for _ in range(20))]
         assert lo < np.mean(d) < hi, (amp, np.mean(d))
     assert (warp_mask_smooth(m, rng, 0.0) == m).all()
+
+
+def test_crop_bank_from_a_detectors_masks(toy_dataset):
+    """Crops cut with a detector's own boxes and masks keep the true labels of the flowers
+    they are matched to; a detection farther than match_px from every flower gives no crop."""
+    from types import SimpleNamespace
+
+    from flope.detect.teacher import ExactTeacher
+    from flope.pose.data import build_crop_bank
+
+    ds = BopDataset(toy_dataset)
+    exact = build_crop_bank(ds, store_size=96, min_pixels=30)
+    teacher = ExactTeacher()
+    same = build_crop_bank(ds, store_size=96, min_pixels=30, detect=teacher.label)
+    key = lambda b: list(zip(b.view_ids.tolist(), b.flower_ids.tolist()))  # noqa: E731
+    at = {k: i for i, k in enumerate(key(exact))}
+    # the teacher's mask centre is matched to the true centre (partly hidden flowers can be
+    # farther than match_px from it: those few are left out)
+    assert set(key(same)) <= set(at) and len(same) >= 0.75 * len(exact)
+    j = np.array([at[k] for k in key(same)])
+    assert np.allclose(same.R_store_flower, exact.R_store_flower[j], atol=1e-9)
+    assert (same.masks == exact.masks[j]).mean() > 0.99
+
+    def shifted(view, dx):
+        """The teacher's detections moved right by dx pixels (box, centre and mask), the masks eroded."""
+        import cv2
+
+        d = teacher.label(view)
+        m = np.zeros_like(d.masks)
+        m[:, :, dx:] = d.masks[:, :, :-dx]
+        m = np.stack([cv2.erode(x.view(np.uint8), np.ones((3, 3), np.uint8)) > 0 for x in m]) if len(m) else m
+        return SimpleNamespace(boxes=d.boxes + [dx, 0, dx, 0], scores=d.scores, centers=d.centers + [dx, 0], masks=m)
+
+    near = build_crop_bank(ds, store_size=96, min_pixels=30, detect=lambda v: shifted(v, 2))
+    assert set(key(near)) <= set(at) and len(near) >= 0.6 * len(exact)
+    j = np.array([at[k] for k in key(near)])
+    # the true labels, in the frame of a crop camera turned by the 2-pixel shift (< 1°)
+    rel = np.einsum("nji,njk->nik", near.R_store_flower, exact.R_store_flower[j])
+    assert np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))).max() < 1.0
+    assert (near.masks != exact.masks[j]).any(axis=(1, 2)).all()                  # cut with the detector's masks
+    scale = 1280.0 / ds[0].rgb.shape[1]
+    far = build_crop_bank(ds, store_size=96, min_pixels=30, detect=lambda v: shifted(v, int(25 / scale) + 1))
+    assert len(far) == 0

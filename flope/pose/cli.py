@@ -31,7 +31,10 @@ def train_pose(dataset: Path = typer.Argument(..., help="Training BOP dataset (f
                device: Optional[str] = typer.Option(None, help="torch device (default: CUDA when available, else CPU)."),
                mask_jitter_px: int = typer.Option(2, help="Random erode / dilate of the crop mask, ± crop pixels."),
                mask_warp_prob: float = typer.Option(0.0, help="Share of crops whose mask is bent by a smooth random field (student-like masks)."),
-               mask_warp_px: float = typer.Option(0.0, help="Amplitude of that field (crop pixels).")) -> None:
+               mask_warp_px: float = typer.Option(0.0, help="Amplitude of that field (crop pixels)."),
+               masks: str = typer.Option("exact", help="Crop masks: exact (the labels), detector (the student's own "
+                                                       "boxes and masks of the flowers it finds) or both."),
+               detector: Optional[Path] = typer.Option(None, help="Student detector weights for --masks detector|both (default: committed).")) -> None:
     """Train PoseNet (orientation + 2D-centre refinement) on rectified flower crops."""
     from .data import AugmentConfig
     from .model import PoseNetConfig
@@ -42,12 +45,14 @@ def train_pose(dataset: Path = typer.Argument(..., help="Training BOP dataset (f
                       epochs=epochs, batch_size=batch_size, lr=lr, center_weight=center_weight,
                       min_visib_fract=min_visib_fract, min_pixels=min_pixels, seed=seed, threads=threads,
                       max_minutes=max_minutes, pretrained_path=str(pretrained) if pretrained else None,
-                      aug=AugmentConfig(mask_jitter_px=mask_jitter_px, mask_warp_prob=mask_warp_prob, mask_warp_px=mask_warp_px))
+                      aug=AugmentConfig(mask_jitter_px=mask_jitter_px, mask_warp_prob=mask_warp_prob, mask_warp_px=mask_warp_px),
+                      mask_source=masks, detector_weights=str(detector) if detector else None)
     opts = {"--out": out, "--val-dataset": val_dataset, "--representation": representation, "--width": width,
             "--crop-size": crop_size, "--crop-margin": crop_margin, "--epochs": epochs, "--batch-size": batch_size,
             "--lr": lr, "--center-weight": center_weight, "--min-visib-fract": min_visib_fract,
             "--min-pixels": min_pixels, "--seed": seed, "--max-minutes": max_minutes, "--pretrained": pretrained,
-            "--mask-jitter-px": mask_jitter_px, "--mask-warp-prob": mask_warp_prob or None, "--mask-warp-px": mask_warp_px or None}
+            "--mask-jitter-px": mask_jitter_px, "--mask-warp-prob": mask_warp_prob or None, "--mask-warp-px": mask_warp_px or None,
+            "--masks": masks if masks != "exact" else None, "--detector": detector}
     cmd = "flope train pose " + shlex.quote(str(dataset)) + "".join(
         f" {k} {shlex.quote(str(v))}" for k, v in opts.items() if v is not None)
     try:

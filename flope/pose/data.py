@@ -77,8 +77,15 @@ class CropBank:
 
 
 def build_crop_bank(dataset, store_size: int = 160, store_margin: float = 2.0, min_visib_fract: float = 0.3,
-                    min_pixels: int = 60, views: slice | list[int] | None = None, log=None) -> CropBank:
-    """Wide crops of every labelled flower of a :class:`~flope.dataset.BopDataset` (or a path)."""
+                    min_pixels: int = 60, views: slice | list[int] | None = None, log=None,
+                    detect=None, match_px: float = 20.0) -> CropBank:
+    """Wide crops of every labelled flower of a :class:`~flope.dataset.BopDataset` (or a path).
+
+    ``detect``: None = crops from the exact labels (the flower's visible mask and box);
+    a callable ``view -> detections`` (e.g. ``lambda v: student.detect(v.rgb)``)
+    = crops from the detector's own box and mask of each labelled flower it finds (one-to-one
+    by 2D centre, within ``match_px`` at 1280 px width), with the true pose as the label: the
+    crops PoseNet sees behind that detector at inference."""
     if isinstance(dataset, (str, Path)):
         from ..dataset import BopDataset
 
@@ -88,12 +95,11 @@ def build_crop_bank(dataset, store_size: int = 160, store_margin: float = 2.0, m
     t0 = time.perf_counter()
     for n_done, i in enumerate(idx):
         view = dataset[i]
-        for g in view.gts:
-            if g.visib_fract < min_visib_fract or g.px_count_visib < min_pixels:
-                continue
-            m = view.flower_id_map == g.flower_id
-            x, y, w, h = g.bbox_visib
-            center = np.array([[x + w / 2 - 0.5, y + h / 2 - 0.5]])
+        gts = [g for g in view.gts if g.visib_fract >= min_visib_fract and g.px_count_visib >= min_pixels]
+        for g, m, box in _labelled_masks(view, gts, detect, match_px):
+            x0, y0, x1, y1 = box
+            w, h = x1 - x0, y1 - y0
+            center = np.array([[x0 + w / 2 - 0.5, y0 + h / 2 - 0.5]])
             hs = np.array([0.5 * max(w, h)])
             R_cc, Kc, H = crop_cameras(center, hs, view.K, store_size, store_margin)
             img = warp_crop(view.rgb, H[0], store_size)
@@ -119,6 +125,28 @@ def build_crop_bank(dataset, store_size: int = 160, store_margin: float = 2.0, m
         np.stack(out["K"]) if n else np.zeros((0, 3, 3)), np.stack(out["R"]) if n else np.zeros((0, 3, 3)),
         np.stack(out["c"]) if n else np.zeros((0, 3)), np.asarray(out["hs"], np.float64),
         np.asarray(out["v"], np.int64), np.asarray(out["f"], np.int64), np.asarray(out["vf"], np.float64), store_margin)
+
+
+def _labelled_masks(view, gts, detect, match_px: float):
+    """(gt, mask (H, W) bool, box (x0, y0, x1, y1) pixel edges) per labelled flower: the exact
+    ones, or the detector's matched to them."""
+    if detect is None:
+        for g in gts:
+            x, y, w, h = g.bbox_visib
+            yield g, view.flower_id_map == g.flower_id, (x, y, x + w, y + h)
+        return
+    from ..detect.matching import center_distances, hungarian
+    from ..estimator.estimator import detection_arrays
+
+    if not gts:
+        return
+    boxes, _, centers, masks = detection_arrays(detect(view))
+    if len(boxes) == 0:
+        return
+    d = center_distances(centers, np.array([g.center_px for g in gts])) * (1280.0 / view.rgb.shape[1])
+    for r, c in hungarian(d, max_cost=match_px):
+        if masks[r].any():
+            yield gts[c], masks[r], tuple(float(v) for v in boxes[r])
 
 
 @dataclass

@@ -51,6 +51,11 @@ class TrainConfig:
     threads: int = 1  # torch CPU threads; >1 is catastrophically slow on oversubscribed cores (OpenMP spin)
     max_minutes: float | None = None
     pretrained_path: str | None = None
+    # which masks the crops are cut with: "exact" (the renderer's labels), "detector" (the
+    # student detector's own boxes and masks of the flowers it finds: what PoseNet gets behind
+    # it at inference) or "both" (the two crop sets together)
+    mask_source: str = "exact"
+    detector_weights: str | None = None   # None: the committed student
 
 
 def pick_device(device: str | None = None) -> torch.device:
@@ -59,14 +64,42 @@ def pick_device(device: str | None = None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def _bank_for(dataset, cfg: TrainConfig, cache: Path | None, log) -> CropBank:
-    if cache is not None and cache.exists():
-        log(f"crop cache {cache}")
-        return CropBank.load(cache)
-    bank = build_crop_bank(dataset, cfg.store_size, cfg.store_margin, cfg.min_visib_fract, cfg.min_pixels, log=log)
-    if cache is not None:
-        bank.save(cache)
-    return bank
+def _bank_for(dataset, cfg: TrainConfig, cache_dir: Path | None, log) -> CropBank:
+    """The crop bank of ``dataset`` for ``cfg.mask_source`` (cached per source in ``cache_dir``)."""
+    if cfg.mask_source not in ("exact", "detector", "both"):
+        raise FlopeError(f"TrainConfig.mask_source must be 'exact', 'detector' or 'both', got {cfg.mask_source!r}")
+    root = Path(getattr(dataset, "root", dataset))
+    tag = f"s{cfg.store_size}_m{cfg.store_margin}_v{cfg.min_visib_fract}_p{cfg.min_pixels}"
+    banks = []
+    for src in (("exact", "detector") if cfg.mask_source == "both" else (cfg.mask_source,)):
+        detect, name = None, f"{root.name}_{tag}.npz"
+        if src == "detector":
+            from ..detect.detector import DEFAULT_WEIGHTS, FlowerDetector
+
+            w = Path(cfg.detector_weights or DEFAULT_WEIGHTS)
+            if not w.exists():
+                raise FlopeError(f"{w}: detector weights not found (TrainConfig.detector_weights)")
+            st = w.stat()
+            name = f"{root.name}_{tag}_det-{w.stem}-{st.st_size}.npz"
+            det = None
+
+            def detect(view, _w=w):
+                nonlocal det
+                if det is None:
+                    det = FlowerDetector(_w, backend="onnx", threads=cfg.threads)
+                return det.detect(view.rgb)
+        cache = cache_dir / name if cache_dir is not None else None
+        if cache is not None and cache.exists():
+            log(f"crop cache {cache}")
+            banks.append(CropBank.load(cache))
+            continue
+        log(f"crops from {'the exact labels' if src == 'exact' else 'detector ' + str(w)} ...")
+        bank = build_crop_bank(dataset, cfg.store_size, cfg.store_margin, cfg.min_visib_fract, cfg.min_pixels, log=log,
+                               detect=detect)
+        if cache is not None:
+            bank.save(cache)
+        banks.append(bank)
+    return banks[0] if len(banks) == 1 else CropBank.concat(banks)
 
 
 @torch.no_grad()
@@ -109,14 +142,12 @@ def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig()
     cache = Path(cache_dir) if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
-    tag = f"s{cfg.store_size}_m{cfg.store_margin}_v{cfg.min_visib_fract}_p{cfg.min_pixels}"
     root = Path(getattr(dataset, "root", dataset))
-    bank = _bank_for(dataset, cfg, cache / f"{root.name}_{tag}.npz" if cache else None, log)
+    bank = _bank_for(dataset, cfg, cache, log)
     if len(bank) == 0:
         raise FlopeError(f"{root}: no flower has visib_fract >= {cfg.min_visib_fract} and >= {cfg.min_pixels} px")
     if val_dataset is not None:
-        vroot = Path(getattr(val_dataset, "root", val_dataset))
-        val_bank = _bank_for(val_dataset, cfg, cache / f"{vroot.name}_{tag}.npz" if cache else None, log)
+        val_bank = _bank_for(val_dataset, cfg, cache, log)
         train_bank = bank
     else:
         views = np.unique(bank.view_ids)
