@@ -161,3 +161,93 @@ def test_blind_finish_waits_for_a_second_try_when_another_direction_is_left(ur5)
     com.failed_tries[5] = 0
     com.cfg = CommanderConfig(blind_when="first")
     assert com._blind_allowed(c, tr)
+
+
+def test_front_check_trusts_only_a_depth_measured_facing():
+    """A close view whose facing points away from the camera fails the try only when that
+    facing was measured from the depth; a network-only facing (a leaf's sliver of the flower)
+    is no evidence about front or back."""
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig
+    from flope.geometry.rotations import frame_from_z
+
+    com = Commander.__new__(Commander)
+    com.cfg = CommanderConfig()
+    cam, p = np.array([0.0, 0.0, 0.1]), np.zeros(3)
+    front, back = frame_from_z(np.array([0.0, 0.0, 1.0])), frame_from_z(np.array([0.0, 0.0, -1.0]))
+
+    def judged(R, from_depth):
+        m = SimpleNamespace(R_world_flower=R, facing_from_depth=from_depth)
+        f = com._trusted_live_facing(m)
+        return None if f is None else com._seen_from_behind(p, f, cam)
+
+    assert judged(front, True) is False and judged(back, True) is True
+    assert judged(back, None) is True              # unknown source (e.g. the simulation's): trusted
+    assert judged(back, False) is None             # network-only: not used
+    com.cfg = CommanderConfig(front_needs_depth_facing=False)
+    assert judged(back, False) is True
+    com.cfg = CommanderConfig(check_front=False)
+    assert judged(back, True) is False
+
+
+def test_blind_finish_aims_at_the_clean_position_when_it_is_sure(ur5):
+    """The blind finish goes to the track's clean position (well-visible views only) when that
+    is known within blind_max_sigma_p_m, else to the track's main estimate."""
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine, State
+
+    com = Commander.__new__(Commander)
+    com.cfg = CommanderConfig(blind_max_sigma_p_m=0.0025)
+    com.events = []
+
+    def move(c, q, target=None):
+        c.arm.q = q
+
+    com._move = move
+    q_home = ur5.q.copy()
+    tip = ur5.fk_tip()
+    goal = tip[:3, 3] + 0.05 * tip[:3, 2]
+    side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    clean_goal = goal + 0.004 * side
+    for clean_sigma, expect in ((0.001, clean_goal), (0.004, goal)):
+        ur5.q = q_home.copy()
+        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
+        c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, goal.copy(), tip[:3, 2].copy()
+        tr = SimpleNamespace(sigma_p_m=0.002, facing_world=-tip[:3, 2],
+                             clean=SimpleNamespace(x=clean_goal, sigma_m=clean_sigma))
+        assert com._blind_finish(c, tr, "target occluded from the approach")
+        assert np.linalg.norm(ur5.fk_tip()[:3, 3] - (expect + com.cfg.press_m * tip[:3, 2])) < 1e-3
+    ur5.q = q_home
+
+
+def test_no_contact_far_off_the_facing(ur5):
+    """The tip does not rub a flower it would meet more than max_tip_off_facing_deg off the
+    track's −facing: a blind finish is refused there (the caller fails the try)."""
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine, State
+
+    com = Commander.__new__(Commander)
+    com.cfg = CommanderConfig(facing_correction_cone_deg=0.0)   # keep the planned direction
+    com.events = []
+    com._move = lambda c, q, target=None: setattr(c.arm, "q", q)
+    q_home = ur5.q.copy()
+    tip = ur5.fk_tip()
+    goal = tip[:3, 3] + 0.05 * tip[:3, 2]
+    side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    for off_deg, ok in ((20.0, True), (35.0, False)):
+        a = np.radians(off_deg)
+        facing = -(np.cos(a) * tip[:3, 2] + np.sin(a) * side)     # the flower faces off the tip axis
+        ur5.q = q_home.copy()
+        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
+        c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, goal.copy(), tip[:3, 2].copy()
+        tr = SimpleNamespace(sigma_p_m=0.001, facing_world=facing)
+        assert com._too_far_off_facing(c, tr) is (not ok)
+        assert com._blind_finish(c, tr, "target occluded from the approach") is ok
+    ur5.q = q_home

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from flope.geometry.rotations import frame_from_z
 from flope.refine import FlowerMap, MapConfig, Measurement
@@ -186,3 +187,31 @@ def test_map_survives_kill_between_updates(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert first == m.seq + 1
+
+
+def test_clean_position_follows_the_views_that_show_the_whole_flower(rng, tmp_path):
+    """A leaf hides half the flower from most views (small masks, centres pulled 5 mm toward
+    the visible half): the track's clean position, fused from the well-visible views only,
+    stays on the flower; the main estimate is pulled; the clean one survives a reload."""
+    from flope.geometry.camera import PinholeCamera
+
+    cam = PinholeCamera(640, 360, 400.0, 400.0, 320.0, 180.0)
+    T = np.eye(4)                                   # camera at the origin looking along +z
+    true = np.array([0.0, 0.0, 0.25])
+    facing = np.array([0.0, 0.0, -1.0])             # toward the camera
+    full_area = np.pi * (400.0 * 0.0149 / 0.25) ** 2
+    fmap = FlowerMap(MapConfig(), autosave_path=tmp_path / "map.json")
+    for k in range(30):
+        partial = k % 5 != 0
+        m = meas(true + ([0.005, 0, 0] if partial else 0.0), facing, rng, sigma=0.0005, rot_deg=3.0)
+        m.area_px = full_area * (0.4 if partial else 0.95)
+        fmap.update([m], float(k), cam, T)
+    tr, = fmap.confirmed()
+    assert np.linalg.norm(tr.position_world - true) > 0.003
+    assert tr.clean is not None and np.linalg.norm(tr.clean.x - true) < 0.001
+    assert fmap.visible_fraction(m, facing, cam, T) == pytest.approx(0.4, rel=0.05)    # the last one: partial
+    back = FlowerMap.load(tmp_path / "map.json")
+    assert np.allclose(back.tracks[tr.id].clean.x, tr.clean.x) and back.tracks[tr.id].clean_t == tr.clean_t
+    off = FlowerMap(MapConfig(clean_min_visible_fraction=0.0))
+    off.update([m], 0.0, cam, T)
+    assert off.active()[0].clean is None

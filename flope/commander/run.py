@@ -85,6 +85,9 @@ class CommanderConfig:
     # a larger gap means the map is the one that is off (a target the close view does not see
     # at all is not finished blind: measured, those missed by up to 14 mm)
     blind_max_disagreement_m: float = 0.008
+    # ... and aims at the track's clean position (fused from the views that showed the whole
+    # flower, :class:`~flope.refine.map.MapConfig`) when that is known within blind_max_sigma_p_m
+    blind_use_clean: bool = True
     # when: "first" = at the first hidden view; "second" = from the second try at the flower on,
     # or on the first when no other approach direction is left for this arm (try a sighted
     # finish from another direction first); "last" = only on the flower's last try
@@ -94,6 +97,11 @@ class CommanderConfig:
     blind_when: str = "first"
     flower_radius_m: float = 0.0149
     check_front: bool = True
+    # the front check (and the blind finish's facing agreement) only on a live facing measured
+    # from the depth (the petal plane); diagnosis runs on the UR5 (3 seeds, 31 "seen from
+    # behind" events): a network-only facing was > 60° off in 20 of its 21 (the track right
+    # in 16), a depth-derived one within 30° in 9 of 10 (the track the flipped one in 8)
+    front_needs_depth_facing: bool = True
     press_m: float = 0.001
     approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
     max_attempts_per_track: int = 1
@@ -104,6 +112,11 @@ class CommanderConfig:
     # the servo turns the tip toward the refined −facing when they are this close (a facing
     # estimate farther off is not trusted over the planned direction)
     facing_correction_cone_deg: float = 30.0
+    # no contact when the tip would meet the flower more than this off the track's −facing
+    # (the pollinator must come within the criteria's 30°; the track's facing is known to a
+    # few degrees): the try fails and another direction is tried. UR5 runs (5, before this):
+    # 3 failures at 27-44° off, successes up to 25°. 0 disables
+    max_tip_off_facing_deg: float = 26.0
     blocked_cone_deg: float = 15.0
     time_budget_s: float = 600.0
     max_frames: int = 400
@@ -426,10 +439,9 @@ class Commander:
             # the camera should now see the flower's front; a close live view of its back means
             # the track's facing is flipped and the tip would come from behind (checked first:
             # a blind finish must not come from behind either)
-            to_cam = T[:3, 3] - best
-            face = np.asarray(best_m.R_world_flower, float)[:, 2]
-            if self.cfg.check_front and float(face @ to_cam) < -0.3 * float(np.linalg.norm(to_cam)):
-                self._failed_try(c, "target seen from behind")
+            face = self._trusted_live_facing(best_m)
+            if face is not None and self._seen_from_behind(best, face, T[:3, 3]):
+                self._failed_try(c, "target seen from behind", **self._facing_scores(c, tr, face))
                 return
             if c.visible_fraction < self.cfg.min_visible_fraction:
                 if self._blind_allowed(c, tr) and \
@@ -452,6 +464,9 @@ class Commander:
         q = self._solve_goal(c, tr, self.cfg.press_m if contact else -c.standoff)
         if q is None:
             self._failed_try(c, "servo goal unreachable")
+            return
+        if contact and self._too_far_off_facing(c, tr):
+            self._failed_try(c, "approach too far off the facing")
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
@@ -484,6 +499,16 @@ class Commander:
         v = approach_dir + d
         return v / np.linalg.norm(v)
 
+    def _too_far_off_facing(self, c: _ArmCtx, tr) -> bool:
+        """Would the tip meet the flower more than ``max_tip_off_facing_deg`` off the track's
+        −facing (``c.approach_dir``, as :meth:`_solve_goal` left it)?"""
+        lim = self.cfg.max_tip_off_facing_deg
+        if lim <= 0 or tr is None:
+            return False
+        d = np.asarray(c.approach_dir, float)
+        cos = float(np.dot(d / np.linalg.norm(d), -np.asarray(tr.facing_world, float)))
+        return bool(cos < np.cos(np.radians(lim)))
+
     def _blind_allowed(self, c: _ArmCtx, tr) -> bool:
         w = self.cfg.blind_when
         if w == "first" or (w == "second" and self.failed_tries.get(c.target, 0) >= 1):
@@ -512,8 +537,13 @@ class Commander:
             cos = float(np.dot(live_facing, tr.facing_world)) / max(float(np.linalg.norm(live_facing)), 1e-12)
             if cos < np.cos(np.radians(self.cfg.blind_max_facing_disagreement_deg)):
                 return False
+        clean = getattr(tr, "clean", None)
+        live0 = c.live
+        if self.cfg.blind_use_clean and clean is not None and clean.sigma_m <= lim:
+            c.live = clean.x.copy()   # the estimate from the views that showed the whole flower
         q = self._solve_goal(c, tr, self.cfg.press_m)
-        if q is None:
+        if q is None or self._too_far_off_facing(c, tr):
+            c.live = live0
             return False
         c.blind = True
         self.events.append({"t": c.clock, "arm": c.arm.name, "event": why + ": blind finish on the map estimate",
@@ -522,6 +552,33 @@ class Commander:
         self._move(c, q, target=c.target)
         c.sm.on("contact", c.clock)
         return True
+
+    def _trusted_live_facing(self, m) -> np.ndarray | None:
+        """The live measurement's facing (world), or None when it is not evidence about front
+        or back: with ``front_needs_depth_facing``, a facing from the appearance network alone
+        (``facing_from_depth`` False: typically the sliver a leaf leaves of the flower)."""
+        if self.cfg.front_needs_depth_facing and getattr(m, "facing_from_depth", None) is False:
+            return None
+        return np.asarray(m.R_world_flower, float)[:, 2]
+
+    def _seen_from_behind(self, p_live: np.ndarray, live_facing: np.ndarray, camera_world: np.ndarray) -> bool:
+        """Does the close view show the target's back (its facing points away from the camera)?
+        Always False with ``check_front`` off."""
+        to_cam = np.asarray(camera_world, float) - np.asarray(p_live, float)
+        return bool(self.cfg.check_front and float(live_facing @ to_cam) < -0.3 * float(np.linalg.norm(to_cam)))
+
+    def _facing_scores(self, c: _ArmCtx, tr, live_facing: np.ndarray) -> dict:
+        """Simulation scoring only (never read by the Commander): the live measurement's and the
+        track's facing errors against the true flower, degrees."""
+        if tr is None:
+            return {}
+        mt = tr.majority_truth()
+        truth = self.world.truth(c.clock)
+        if mt not in truth:
+            return {}
+        z = truth[mt][1][:, 2]
+        ang = lambda v: round(float(np.degrees(np.arccos(np.clip(v @ z / np.linalg.norm(v), -1, 1)))), 1)  # noqa: E731
+        return {"live_facing_err_deg": ang(np.asarray(live_facing, float)), "track_facing_err_deg": ang(tr.facing_world)}
 
     def _failed_try(self, c: _ArmCtx, event: str, transition: str = "unreachable", **info) -> None:
         """This try at the target failed (logged): its approach direction is blocked for the
@@ -557,7 +614,8 @@ class Commander:
         mt = tr.majority_truth()
         err_mt = float(np.linalg.norm(truth[mt][0] - tip[:3, 3]) * 1000) if mt in truth else float("nan")
         tr.attempts += 1
-        self.attempts.append({"t": t, "arm": c.arm.name, "track": int(c.target), "flower": int(fid),
+        off_facing = float(np.degrees(np.arccos(np.clip(np.dot(tip[:3, 2], -tr.facing_world), -1, 1))))
+        self.attempts.append({"t": t, "arm": c.arm.name, "tip_vs_track_facing_deg": round(off_facing, 1), "track": int(c.target), "flower": int(fid),
                               "majority_truth": tr.majority_truth(), "success": bool(ok),
                               "tip_error_mm": float(dists[k] * 1000), "angle_error_deg": ang,
                               "servo_steps": c.steps, "tip_to_majority_mm": err_mt,
@@ -569,7 +627,11 @@ class Commander:
                               "blind": bool(c.blind),
                               # perception vs control: the live estimate steered to, against the true centre
                               "live_err_mm": float(np.linalg.norm(P[k] - c.live) * 1000) if c.live is not None else float("nan"),
-                              "track_err_mm": float(np.linalg.norm(truth[mt][0] - tr.position_world) * 1000) if mt in truth else float("nan")})
+                              "track_err_mm": float(np.linalg.norm(truth[mt][0] - tr.position_world) * 1000) if mt in truth else float("nan"),
+                              "clean_err_mm": float(np.linalg.norm(truth[mt][0] - tr.clean.x) * 1000)
+                              if mt in truth and tr.clean is not None else float("nan"),
+                              "clean_sigma_mm": float(tr.clean.sigma_m * 1000) if tr.clean is not None else float("nan"),
+                              "sigma_p_mm": float(tr.sigma_p_m * 1000)})
         self.map.mark_pollinated(c.target)
         c.clock += c.arm.timing.rub_s
         c.sm.on("rubbed", c.clock)

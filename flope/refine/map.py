@@ -74,6 +74,12 @@ class MapConfig:
     # the flowers as never ready.)
     position_q_m2_per_s: float = 0.0002 ** 2
     sway_sigma_m: float = 0.001
+    # each track also keeps a "clean" position fused only from the views that showed at least
+    # this share of the flower (mask area over the area a flower of ``flower_radius_m`` would
+    # cover at that distance and view angle): a flower a leaf hides from most views has its
+    # main estimate pulled toward its visible part; 0 disables
+    clean_min_visible_fraction: float = 0.6
+    flower_radius_m: float = 0.0149
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -94,6 +100,8 @@ class FlowerTrack:
     attempts: int = 0
     view_dirs: list = field(default_factory=list)   # unit flower->camera directions (world), last 32
     truth_votes: dict = field(default_factory=dict)  # simulation-only scoring: sim_truth_id -> count
+    clean: PositionKF | None = None                 # position from well-visible views only (MapConfig)
+    clean_t: float = 0.0                            # time of its last update
 
     @property
     def position_world(self) -> np.ndarray:
@@ -136,7 +144,8 @@ class FlowerTrack:
                 "hits": self.hits, "misses": self.misses, "consecutive_misses": self.consecutive_misses,
                 "born_t": self.born_t, "last_t": self.last_t, "pollinated": self.pollinated,
                 "attempts": self.attempts, "view_dirs": [list(map(float, v)) for v in self.view_dirs],
-                "truth_votes": {str(k): v for k, v in self.truth_votes.items()}}
+                "truth_votes": {str(k): v for k, v in self.truth_votes.items()},
+                "clean": self.clean.to_json() if self.clean is not None else None, "clean_t": self.clean_t}
 
     @classmethod
     def from_json(cls, d: dict) -> "FlowerTrack":
@@ -144,7 +153,8 @@ class FlowerTrack:
                    int(d["hits"]), int(d["misses"]), int(d["consecutive_misses"]), float(d["born_t"]),
                    float(d["last_t"]), bool(d["pollinated"]), int(d["attempts"]),
                    [np.asarray(v, float) for v in d["view_dirs"]],
-                   {int(k): int(v) for k, v in d["truth_votes"].items()})
+                   {int(k): int(v) for k, v in d["truth_votes"].items()},
+                   PositionKF.from_json(d["clean"]) if d.get("clean") else None, float(d.get("clean_t", 0.0)))
 
 
 class FlowerMap:
@@ -274,11 +284,13 @@ class FlowerMap:
             if tr is None:
                 if bool(m.depth_valid):
                     tr = self._new_track(m, t, view_dir)
+                    self._update_clean(tr, m, camera, world_from_camera)
                     pairs.append((idx_of[k], tr.id))
                     used_tracks.add(tr.id)
                 continue
             if bool(m.depth_valid):
                 tr.pos.update(np.asarray(m.position_world, float), self._meas_cov(m))
+                self._update_clean(tr, m, camera, world_from_camera)
             tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
             tr.hits += 1
             tr.consecutive_misses = 0
@@ -311,6 +323,39 @@ class FlowerMap:
             self.save(self.autosave_path)
         return pairs
 
+    def visible_fraction(self, m: MeasurementLike, facing: np.ndarray, camera: PinholeCamera | None,
+                         world_from_camera: np.ndarray | None) -> float:
+        """Share of the flower a depth-valid measurement's mask shows: its ``area_px`` over
+        π (f r / z)² |cos θ| (a disc of ``flower_radius_m`` at the measurement's depth, θ between
+        ``facing`` and the view ray; |cos θ| at least 0.2). NaN when unknown."""
+        area = float(getattr(m, "area_px", float("nan")))
+        if camera is None or world_from_camera is None or not np.isfinite(area):
+            return float("nan")
+        T = np.asarray(world_from_camera, float)
+        p_cam = T[:3, :3].T @ (np.asarray(m.position_world, float) - T[:3, 3])
+        z = float(p_cam[2])
+        if z <= 0:
+            return float("nan")
+        ray = T[:3, :3] @ (p_cam / np.linalg.norm(p_cam))
+        cos = max(abs(float(np.dot(ray, facing))), 0.2)
+        f = 0.5 * (camera.fx + camera.fy)
+        return area / (np.pi * (f * self.config.flower_radius_m / z) ** 2 * cos)
+
+    def _update_clean(self, tr: FlowerTrack, m: MeasurementLike, camera, world_from_camera) -> None:
+        thr = self.config.clean_min_visible_fraction
+        if thr <= 0:
+            return
+        vis = self.visible_fraction(m, tr.facing_world, camera, world_from_camera)
+        if not (vis >= thr):
+            return
+        z, R = np.asarray(m.position_world, float), self._meas_cov(m)
+        if tr.clean is None:
+            tr.clean = PositionKF.from_measurement(z, R, q_m2_per_s=self.config.position_q_m2_per_s)
+        else:
+            tr.clean.predict(max(0.0, self.t - tr.clean_t))
+            tr.clean.update(z, R)
+        tr.clean_t = self.t
+
     def _meas_cov(self, m: MeasurementLike) -> np.ndarray:
         """The measurement's position covariance (world) plus the sway variance."""
         c = np.asarray(m.cov_position_world, float)
@@ -330,6 +375,7 @@ class FlowerMap:
                     if d < self.config.pollinated_merge_dist_m or (moved and d < self.config.displaced_merge_dist_m):
                         if moved and drop.last_t >= keep.last_t:
                             keep.pos, keep.rot = drop.pos, drop.rot   # the flower is where it is seen now
+                            keep.clean, keep.clean_t = drop.clean, drop.clean_t
                             keep.consecutive_misses = 0
                             keep.last_t = drop.last_t
                         self._absorb(keep, drop)

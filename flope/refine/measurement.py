@@ -56,6 +56,9 @@ class Measurement:
     center_px: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
     camera_position_world: np.ndarray | None = None
     area_px: float = float("nan")    # visible pixels of the flower's mask (NaN: unknown)
+    # the facing's sign and axis came from the depth image (the petal plane), not from the
+    # appearance network alone; None: unknown (trusted like a depth-derived one)
+    facing_from_depth: bool | None = None
     sim_truth_id: int = -1
 
     @property
