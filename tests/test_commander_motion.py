@@ -164,16 +164,16 @@ def test_blind_finish_waits_for_a_second_try_when_another_direction_is_left(ur5)
 
 
 def test_front_check_trusts_only_a_depth_measured_facing():
-    """A close view whose facing points away from the camera fails the try only when that
-    facing was measured from the depth; a network-only facing (a leaf's sliver of the flower)
-    is no evidence about front or back."""
+    """With front_needs_depth_facing, a close view whose facing points away from the camera
+    fails the try only when that facing was measured from the depth; a network-only facing
+    (a leaf's sliver of the flower) is not used. Off (the default), every live facing is."""
     from types import SimpleNamespace
 
     from flope.commander.run import Commander, CommanderConfig
     from flope.geometry.rotations import frame_from_z
 
     com = Commander.__new__(Commander)
-    com.cfg = CommanderConfig()
+    com.cfg = CommanderConfig(front_needs_depth_facing=True)
     cam, p = np.array([0.0, 0.0, 0.1]), np.zeros(3)
     front, back = frame_from_z(np.array([0.0, 0.0, 1.0])), frame_from_z(np.array([0.0, 0.0, -1.0]))
 
@@ -185,7 +185,7 @@ def test_front_check_trusts_only_a_depth_measured_facing():
     assert judged(front, True) is False and judged(back, True) is True
     assert judged(back, None) is True              # unknown source (e.g. the simulation's): trusted
     assert judged(back, False) is None             # network-only: not used
-    com.cfg = CommanderConfig(front_needs_depth_facing=False)
+    com.cfg = CommanderConfig()
     assert judged(back, False) is True
     com.cfg = CommanderConfig(check_front=False)
     assert judged(back, True) is False
@@ -200,7 +200,7 @@ def test_blind_finish_aims_at_the_clean_position_when_it_is_sure(ur5):
     from flope.commander.states import ArmStateMachine, State
 
     com = Commander.__new__(Commander)
-    com.cfg = CommanderConfig(blind_max_sigma_p_m=0.0025)
+    com.cfg = CommanderConfig(blind_max_sigma_p_m=0.0025, blind_use_clean=True)
     com.events = []
 
     def move(c, q, target=None):

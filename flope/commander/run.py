@@ -85,9 +85,11 @@ class CommanderConfig:
     # a larger gap means the map is the one that is off (a target the close view does not see
     # at all is not finished blind: measured, those missed by up to 14 mm)
     blind_max_disagreement_m: float = 0.008
-    # ... and aims at the track's clean position (fused from the views that showed the whole
-    # flower, :class:`~flope.refine.map.MapConfig`) when that is known within blind_max_sigma_p_m
-    blind_use_clean: bool = True
+    # ... aimed at the track's clean position (fused from the views that showed the whole
+    # flower, :class:`~flope.refine.map.MapConfig`) when that is known within
+    # blind_max_sigma_p_m. Off: UR5 NBV, 10 runs each, no measurable gain (success 87.3 ± 5.4 %
+    # with it, 89.0 ± 4.0 % without; blind finishes 51 of 75 and 46 of 62 succeeded)
+    blind_use_clean: bool = False
     # when: "first" = at the first hidden view; "second" = from the second try at the flower on,
     # or on the first when no other approach direction is left for this arm (try a sighted
     # finish from another direction first); "last" = only on the flower's last try
@@ -97,11 +99,13 @@ class CommanderConfig:
     blind_when: str = "first"
     flower_radius_m: float = 0.0149
     check_front: bool = True
-    # the front check (and the blind finish's facing agreement) only on a live facing measured
-    # from the depth (the petal plane); diagnosis runs on the UR5 (3 seeds, 31 "seen from
-    # behind" events): a network-only facing was > 60° off in 20 of its 21 (the track right
-    # in 16), a depth-derived one within 30° in 9 of 10 (the track the flipped one in 8)
-    front_needs_depth_facing: bool = True
+    # True: the front check (and the blind finish's facing agreement) only on a live facing
+    # measured from the depth (the petal plane). In UR5 diagnosis runs (3 seeds, 31 "seen from
+    # behind" events) a network-only facing was > 60° off in 20 of its 21 — but the direction
+    # that false alarm blocks sends the arm round to another one, where it often gets a sighted
+    # or better blind finish: with True, UR5 NBV (10 runs) gave 93.7 % attempts / 79.5 %
+    # success (blind finishes 45 of 86 succeeded), with False 90.5 % / 87.3 % (51 of 75)
+    front_needs_depth_facing: bool = False
     press_m: float = 0.001
     approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
     max_attempts_per_track: int = 1
