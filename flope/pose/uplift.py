@@ -159,14 +159,17 @@ class PlaneFit:
 def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config: DepthConfig = DepthConfig(),
                     box_xyxy: np.ndarray | None = None, min_points: int = 30, max_planarity: float = 0.2,
                     min_extent_m: float = 0.002, erode_px: int = 1, trim_m: float = 0.0,
-                    trim_iters: int = 2, ransac_iters: int = 48) -> PlaneFit:
+                    trim_iters: int = 2, ransac_iters: int = 48, ransac_points: int = 256,
+                    ransac_skip_frac: float = 0.97) -> PlaneFit:
     """PCA plane of a flower's valid depth pixels (eroded mask, sensor range, within 4 MAD +
     1 cm of the median depth), back-projected with ``K`` (z-depth, or ray depth per
     ``config.convention``). The flower frame's z axis is the petal plane's normal
     (docs/conventions.md), so this measures the facing axis up to its sign.
 
     ``trim_m`` > 0: the plane is the one (of the PCA plane and ``ransac_iters`` planes through
-    random point triples, fixed seed) with the most points within ``trim_m``, refit by PCA
+    random point triples, fixed seed, scored on at most ``ransac_points`` points; none when
+    the PCA plane already holds ``ransac_skip_frac`` of them) with the most points within
+    ``trim_m``, refit by PCA
     ``trim_iters`` times on the points within ``trim_m`` of it (a mask that bleeds onto the
     leaves behind the flower tilts a plain PCA plane; those points lie off the petals' plane
     by more than the cup of the petals)."""
@@ -203,24 +206,26 @@ def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config
     ev, V = np.linalg.eigh(np.cov(Q.T))
     if trim_m > 0:
         # RANSAC (the PCA plane and ``ransac_iters`` planes through random point triples; the
-        # one with the most points within trim_m wins), then PCA refits on its inliers
-        rng = np.random.default_rng(0)
-        best_n, best_c = V[:, 0], int((np.abs(Q @ V[:, 0]) < trim_m).sum())
-        tri = rng.integers(0, len(Q), (ransac_iters, 3))
-        nr = np.cross(Q[tri[:, 1]] - Q[tri[:, 0]], Q[tri[:, 2]] - Q[tri[:, 0]])
-        ln = np.linalg.norm(nr, axis=1)
-        ok_t = ln > 1e-12
-        if ok_t.any():
-            nr = nr[ok_t] / ln[ok_t, None]
-            cnt = (np.abs((Q[None, :, :] - Q[tri[ok_t, 0]][:, None, :]) @ nr[:, :, None])[..., 0] < trim_m).sum(axis=1)
-            k = int(np.argmax(cnt))
-            if cnt[k] > best_c:
-                best_n, p_on = nr[k], Q[tri[ok_t, 0][k]]
-                inl = np.abs((Q - p_on) @ best_n) < trim_m
-            else:
-                inl = np.abs(Q @ best_n) < trim_m
-        else:
-            inl = np.abs(Q @ best_n) < trim_m
+        # one with the most points within trim_m wins, counted on at most ``ransac_points``
+        # points), then PCA refits on its inliers. Skipped when the PCA plane already holds
+        # ``ransac_skip_frac`` of the points (a clean mask: nothing to reject)
+        best_n = V[:, 0]
+        inl = np.abs(Q @ best_n) < trim_m
+        if inl.mean() < ransac_skip_frac:
+            rng = np.random.default_rng(0)
+            S = Q if len(Q) <= ransac_points else Q[rng.choice(len(Q), ransac_points, replace=False)]
+            best_c = int((np.abs(S @ best_n) < trim_m).sum())
+            tri = rng.integers(0, len(S), (ransac_iters, 3))
+            nr = np.cross(S[tri[:, 1]] - S[tri[:, 0]], S[tri[:, 2]] - S[tri[:, 0]])
+            ln = np.linalg.norm(nr, axis=1)
+            ok_t = ln > 1e-12
+            if ok_t.any():
+                nr = nr[ok_t] / ln[ok_t, None]
+                p0 = S[tri[ok_t, 0]]
+                cnt = (np.abs(S @ nr.T - np.sum(p0 * nr, axis=1)[None, :]) < trim_m).sum(axis=0)
+                k = int(np.argmax(cnt))
+                if cnt[k] > best_c:
+                    inl = np.abs((Q - p0[k]) @ nr[k]) < trim_m
         for _ in range(trim_iters):
             if inl.sum() < min_points or inl.all():
                 break
