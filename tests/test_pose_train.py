@@ -144,3 +144,28 @@ def test_crop_bank_from_a_detectors_masks(toy_dataset):
     scale = 1280.0 / ds[0].rgb.shape[1]
     far = build_crop_bank(ds, store_size=96, min_pixels=30, detect=lambda v: shifted(v, int(25 / scale) + 1))
     assert len(far) == 0
+
+
+def test_extra_datasets_all_train_and_caches_are_per_dataset(toy_dataset, tmp_path):
+    """--extra: every crop of an extra dataset trains (validation stays on the first one's
+    last views); crop caches are named after each dataset's folder (a Path's own ``root``
+    attribute is "/", not the dataset)."""
+    import shutil
+
+    from flope.pose.data import build_crop_bank
+    from flope.pose.model import PoseNetConfig
+    from flope.pose.train import TrainConfig, _dataset_root, train_posenet
+
+    assert _dataset_root(toy_dataset).name == toy_dataset.name == _dataset_root(BopDataset(toy_dataset)).name
+    other = tmp_path / "other_plant"
+    shutil.copytree(toy_dataset, other)
+    cfg = TrainConfig(model=PoseNetConfig(width=8, crop_size=48, hidden=32), epochs=1, batch_size=8,
+                      store_size=96, min_pixels=30, val_fraction=0.34)
+    base = train_posenet(toy_dataset, tmp_path / "a", cfg, log=None, cache_dir=tmp_path / "cache")
+    rep = train_posenet(toy_dataset, tmp_path / "b", cfg, log=None, cache_dir=tmp_path / "cache", extra_datasets=[other])
+    n_other = len(build_crop_bank(other, store_size=96, min_pixels=30))
+    assert rep["n_train_crops"] == base["n_train_crops"] + n_other
+    assert rep["n_val_crops"] == base["n_val_crops"]
+    names = sorted(p.name for p in (tmp_path / "cache").glob("*.npz"))
+    assert len(names) == 2 and {n.split("_s96")[0] for n in names} == {other.name, toy_dataset.name}
+    assert rep["extra_datasets"] == [str(other)]

@@ -34,7 +34,8 @@ def train_pose(dataset: Path = typer.Argument(..., help="Training BOP dataset (f
                mask_warp_px: float = typer.Option(0.0, help="Amplitude of that field (crop pixels)."),
                masks: str = typer.Option("exact", help="Crop masks: exact (the labels), detector (the student's own "
                                                        "boxes and masks of the flowers it finds) or both."),
-               detector: Optional[Path] = typer.Option(None, help="Student detector weights for --masks detector|both (default: committed).")) -> None:
+               detector: Optional[Path] = typer.Option(None, help="Student detector weights for --masks detector|both (default: committed)."),
+               extra: list[Path] = typer.Option([], "--extra", help="More training BOP datasets (e.g. renders of other plants); all their crops train. Repeatable.")) -> None:
     """Train PoseNet (orientation + 2D-centre refinement) on rectified flower crops."""
     from .data import AugmentConfig
     from .model import PoseNetConfig
@@ -54,10 +55,11 @@ def train_pose(dataset: Path = typer.Argument(..., help="Training BOP dataset (f
             "--mask-jitter-px": mask_jitter_px, "--mask-warp-prob": mask_warp_prob or None, "--mask-warp-px": mask_warp_px or None,
             "--masks": masks if masks != "exact" else None, "--detector": detector}
     cmd = "flope train pose " + shlex.quote(str(dataset)) + "".join(
-        f" {k} {shlex.quote(str(v))}" for k, v in opts.items() if v is not None)
+        f" {k} {shlex.quote(str(v))}" for k, v in opts.items() if v is not None) + "".join(
+        f" --extra {shlex.quote(str(e))}" for e in extra)
     try:
         rep = train_posenet(dataset, out, cfg, val_dataset=val_dataset, cache_dir=cache, device=device, command=cmd,
-                            log=lambda s: typer.echo(s, err=True))
+                            log=lambda s: typer.echo(s, err=True), extra_datasets=list(extra))
     except FlopeError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)

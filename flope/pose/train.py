@@ -64,11 +64,17 @@ def pick_device(device: str | None = None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def _dataset_root(dataset) -> Path:
+    """The folder of a dataset given as a path or as a :class:`~flope.dataset.BopDataset`
+    (a ``Path`` has a ``root`` attribute of its own, "/": not that one)."""
+    return Path(dataset) if isinstance(dataset, (str, Path)) else Path(dataset.root)
+
+
 def _bank_for(dataset, cfg: TrainConfig, cache_dir: Path | None, log) -> CropBank:
     """The crop bank of ``dataset`` for ``cfg.mask_source`` (cached per source in ``cache_dir``)."""
     if cfg.mask_source not in ("exact", "detector", "both"):
         raise FlopeError(f"TrainConfig.mask_source must be 'exact', 'detector' or 'both', got {cfg.mask_source!r}")
-    root = Path(getattr(dataset, "root", dataset))
+    root = _dataset_root(dataset)
     tag = f"s{cfg.store_size}_m{cfg.store_margin}_v{cfg.min_visib_fract}_p{cfg.min_pixels}"
     banks = []
     for src in (("exact", "detector") if cfg.mask_source == "both" else (cfg.mask_source,)):
@@ -131,8 +137,10 @@ def evaluate_bank(model: PoseNet, bank: CropBank, device=None, batch_size: int =
 
 def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig(), val_dataset=None,
                   cache_dir: str | Path | None = None, device: str | None = None, command: str | None = None,
-                  log: Callable[[str], None] | None = print) -> dict:
-    """Train PoseNet on ``dataset`` (BopDataset or path); write the model to ``out_dir``; return the report."""
+                  log: Callable[[str], None] | None = print, extra_datasets=()) -> dict:
+    """Train PoseNet on ``dataset`` (BopDataset or path); write the model to ``out_dir``; return the report.
+    ``extra_datasets``: more BOP datasets (e.g. renders of other plants) whose crops all train;
+    validation stays on ``dataset``'s last views (or ``val_dataset``)."""
     log = log or (lambda s: None)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(max(1, cfg.threads))
@@ -142,7 +150,7 @@ def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig()
     cache = Path(cache_dir) if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
-    root = Path(getattr(dataset, "root", dataset))
+    root = _dataset_root(dataset)
     bank = _bank_for(dataset, cfg, cache, log)
     if len(bank) == 0:
         raise FlopeError(f"{root}: no flower has visib_fract >= {cfg.min_visib_fract} and >= {cfg.min_pixels} px")
@@ -155,6 +163,11 @@ def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig()
         val_views = views[len(views) - n_val:] if n_val else views[:0]
         is_val = np.isin(bank.view_ids, val_views)
         train_bank, val_bank = bank.subset(~is_val), bank.subset(is_val)
+    for j, extra in enumerate(extra_datasets):
+        eb = _bank_for(extra, cfg, cache, log)
+        # view ids of another dataset must not collide with the first one's (or each other's)
+        eb.view_ids = eb.view_ids + 10_000_000 * (j + 1)
+        train_bank = CropBank.concat([train_bank, eb])
     log(f"train crops {len(train_bank)}, val crops {len(val_bank)}")
     model = PoseNet(cfg.model).to(dev)
     if cfg.pretrained_path:
@@ -203,7 +216,8 @@ def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig()
     torch.save({k: v.cpu() for k, v in model.state_dict().items()}, path)
     report = {
         "format": MODEL_FORMAT, "model": cfg.model.to_json(), "train": _cfg_json(cfg),
-        "dataset": str(root), "val_dataset": str(getattr(val_dataset, "root", val_dataset)) if val_dataset is not None else None,
+        "dataset": str(root), "extra_datasets": [str(_dataset_root(e)) for e in extra_datasets],
+        "val_dataset": str(_dataset_root(val_dataset)) if val_dataset is not None else None,
         "n_train_crops": int(len(train_bank)), "n_val_crops": int(len(val_bank)), "parameters": count_parameters(model),
         "val": final, "history": history, "train_seconds": time.perf_counter() - t0, "stopped_early": stopped_early,
         "command": command or " ".join(sys.argv), "torch": torch.__version__,
