@@ -70,16 +70,21 @@ def test_point_covariance_grows_with_depth():
     assert c2[0, 0] > c1[0, 0] and c2[2, 2] > c1[2, 2]
 
 
-def test_petal_plane_fit_recovers_a_tilted_plane():
-    from flope.pose.uplift import fit_petal_plane, pixel_rays
+def _plane_depth(h, w, normal, p0):
+    """(unit normal, (h, w) z-depth image of the plane through ``p0``: ray-plane intersection)."""
+    from flope.pose.uplift import pixel_rays
 
-    h, w = 240, 320
-    n = np.array([0.3, -0.2, -1.0])
-    n /= np.linalg.norm(n)
-    p0 = np.array([0.0, 0.0, 0.3])
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
     yy, xx = np.mgrid[:h, :w]
     r = pixel_rays(np.stack([xx, yy], -1).astype(float), K)
-    z = (p0 @ n) / (r @ n)                                   # ray-plane intersection, z-depth
+    return n, (np.asarray(p0, float) @ n) / (r @ n)
+
+
+def test_petal_plane_fit_recovers_a_tilted_plane():
+    from flope.pose.uplift import fit_petal_plane
+
+    h, w = 240, 320
+    n, z = _plane_depth(h, w, [0.3, -0.2, -1.0], [0.0, 0.0, 0.3])
     m = _disc(h, w, c=(160, 120), r=40)
     rng = np.random.default_rng(0)
     depth = np.where(m, z + rng.normal(0, 0.0005, z.shape), 0).astype(np.float32)
@@ -93,15 +98,10 @@ def test_petal_plane_fit_recovers_a_tilted_plane():
 def test_petal_plane_trim_ignores_a_mask_bleeding_onto_the_leaf_behind():
     """A student mask spills past the petals onto a leaf behind: the plain PCA plane tilts,
     the trimmed refit (EstimatorConfig.plane_trim_m) recovers the petals' normal."""
-    from flope.pose.uplift import fit_petal_plane, pixel_rays
+    from flope.pose.uplift import fit_petal_plane
 
     h, w = 240, 320
-    n = np.array([0.4, -0.1, -1.0])
-    n /= np.linalg.norm(n)
-    p0 = np.array([0.0, 0.0, 0.3])
-    yy, xx = np.mgrid[:h, :w]
-    r = pixel_rays(np.stack([xx, yy], -1).astype(float), K)
-    z_petals = (p0 @ n) / (r @ n)
+    n, z_petals = _plane_depth(h, w, [0.4, -0.1, -1.0], [0.0, 0.0, 0.3])
     z_leaf = np.full_like(z_petals, z_petals[120, 160] + 0.018)   # a leaf facing the camera, 1.8 cm behind
     petals = _disc(h, w, c=(160, 120), r=30)
     mask = _disc(h, w, c=(172, 120), r=34)        # the mask: the petals and a crescent of leaf

@@ -31,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..refine.filters import sphere_exp, tangent_basis
+from ..refine.filters import facing_angle, sphere_exp, tangent_basis
 from ..refine.map import FlowerMap, MapConfig
 from ..refine.simulated import OracleNoisyEstimator, OracleNoiseConfig
 from ..robots.arm import Arm
@@ -509,9 +509,7 @@ class Commander:
         lim = self.cfg.max_tip_off_facing_deg
         if lim <= 0 or tr is None:
             return False
-        d = np.asarray(c.approach_dir, float)
-        cos = float(np.dot(d / np.linalg.norm(d), -np.asarray(tr.facing_world, float)))
-        return bool(cos < np.cos(np.radians(lim)))
+        return bool(np.degrees(facing_angle(c.approach_dir, -np.asarray(tr.facing_world, float))) > lim)
 
     def _blind_allowed(self, c: _ArmCtx, tr) -> bool:
         w = self.cfg.blind_when
@@ -581,8 +579,8 @@ class Commander:
         if mt not in truth:
             return {}
         z = truth[mt][1][:, 2]
-        ang = lambda v: round(float(np.degrees(np.arccos(np.clip(v @ z / np.linalg.norm(v), -1, 1)))), 1)  # noqa: E731
-        return {"live_facing_err_deg": ang(np.asarray(live_facing, float)), "track_facing_err_deg": ang(tr.facing_world)}
+        return {"live_facing_err_deg": round(float(np.degrees(facing_angle(live_facing, z))), 1),
+                "track_facing_err_deg": round(float(np.degrees(facing_angle(tr.facing_world, z))), 1)}
 
     def _failed_try(self, c: _ArmCtx, event: str, transition: str = "unreachable", **info) -> None:
         """This try at the target failed (logged): its approach direction is blocked for the
@@ -618,7 +616,7 @@ class Commander:
         mt = tr.majority_truth()
         err_mt = float(np.linalg.norm(truth[mt][0] - tip[:3, 3]) * 1000) if mt in truth else float("nan")
         tr.attempts += 1
-        off_facing = float(np.degrees(np.arccos(np.clip(np.dot(tip[:3, 2], -tr.facing_world), -1, 1))))
+        off_facing = float(np.degrees(facing_angle(tip[:3, 2], -tr.facing_world)))
         self.attempts.append({"t": t, "arm": c.arm.name, "tip_vs_track_facing_deg": round(off_facing, 1), "track": int(c.target), "flower": int(fid),
                               "majority_truth": tr.majority_truth(), "success": bool(ok),
                               "tip_error_mm": float(dists[k] * 1000), "angle_error_deg": ang,
