@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from flope.geometry.rotations import facing_angle_deg, frame_from_z, random_rotmat
-from flope.refine.filters import (PositionKF, R9RotationFilter, SphereFacingFilter, align_twist, sphere_exp,
-                                  make_rotation_filter)
+from flope.refine.filters import (FLIP_Z, PositionKF, R9RotationFilter, SphereFacingFilter, _RotGate, align_twist,
+                                  make_rotation_filter, sphere_exp)
 
 
 def noisy_rotations(R_true, n, sigma_deg, rng, random_twist=True):
@@ -45,10 +45,53 @@ def test_r9_stays_on_so3_every_update_and_gates_outliers(rng):
     f = R9RotationFilter(R_true, np.radians(20))
     for R in noisy_rotations(R_true, 10, 15.0, rng):
         f.update(R, np.radians(15))
-    # a flipped (outlier) measurement is rejected
-    flipped = R_true @ np.diag([1.0, -1.0, -1.0])
-    assert not f.update(flipped, np.radians(15))
+    # a measurement 70° off (beyond the 35° gate, on the same side) is rejected
+    a = np.radians(70)
+    off = R_true @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    assert not f.update(off, np.radians(15))
     assert facing_angle_deg(f.R, R_true) < 15
+    # without the sign vote a reversed facing is an outlier too
+    g = R9RotationFilter(R_true, np.radians(20), gate=_RotGate(sign_vote=False))
+    for R in noisy_rotations(R_true, 10, 15.0, rng):
+        g.update(R, np.radians(15))
+    assert not g.update(R_true @ FLIP_Z, np.radians(15))
+
+
+@pytest.mark.parametrize("kind", ["r9", "sphere"])
+def test_reversed_facings_do_not_turn_the_track_round(kind, rng):
+    """A quarter of the measurements come reversed (a petal plane's normal with the wrong sign),
+    with the same confident sigma, some three in a row: the filter keeps the side most views
+    show and uses the reversed ones' axis. Without the vote, three reversed in a row reset it
+    to the wrong side."""
+    R_true = random_rotmat(rng)
+    ms = noisy_rotations(R_true, 120, 4.0, rng)
+    rev = rng.random(len(ms)) < 0.25
+    rev[60:63] = True                      # three in a row
+    rev[-8:-5] = True                      # and again near the end
+    rev[0] = False
+    ms = [R @ FLIP_Z if r else R for R, r in zip(ms, rev)]
+    finals = {}
+    for vote in (True, False):
+        f = make_rotation_filter(kind, ms[0], np.radians(4), sign_vote=vote)
+        for i, R in enumerate(ms[1:], start=1):
+            f.update(R, np.radians(4))
+            if vote and i >= 10:
+                assert facing_angle_deg(f.R_world_flower, R_true) < 10, i
+        finals[vote] = facing_angle_deg(f.R_world_flower, R_true)
+    assert finals[True] < 2.0
+    assert finals[False] > 90.0            # the old behaviour ends on the wrong side
+
+
+def test_sign_vote_turns_a_wrong_first_side_round(rng):
+    """The first measurement was reversed: the later views outvote it."""
+    R_true = random_rotmat(rng)
+    ms = noisy_rotations(R_true, 30, 5.0, rng)
+    f = SphereFacingFilter(ms[0] @ FLIP_Z, np.radians(5))
+    for R in ms[1:]:
+        f.update(R, np.radians(5))
+    assert facing_angle_deg(f.R_world_flower, R_true) < 3.0
+    g = SphereFacingFilter.from_json(f.to_json())
+    assert g.sign_votes == f.sign_votes and g.gate.sign_vote
 
 
 def test_twist_alignment_matches_reference(rng):

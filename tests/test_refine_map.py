@@ -215,3 +215,28 @@ def test_clean_position_follows_the_views_that_show_the_whole_flower(rng, tmp_pa
     off = FlowerMap(MapConfig(clean_min_visible_fraction=0.0))
     off.update([m], 0.0, cam, T)
     assert off.active()[0].clean is None
+
+
+def test_a_disturbed_track_follows_its_flower_to_where_it_was_pushed(rng):
+    """After ``disturb`` (an arm passed the flower), views of it 9 mm away update the same
+    track (they are not gated out into a second track) and its position moves there; without
+    it the same views make a new track."""
+    p0, n = np.array([0.0, 0.0, 0.5]), np.array([0.0, -1.0, 0.0])
+    p1 = p0 + np.array([0.009, 0.0, 0.0])
+    out = {}
+    for disturb in (True, False):
+        fmap = FlowerMap(MapConfig())
+        for k in range(40):
+            fmap.update([meas(p0, n, rng, sigma=0.001)], float(k))
+        (tr,) = fmap.confirmed()
+        s0 = tr.sigma_p_m
+        if disturb:
+            fmap.disturb(tr.id, 0.006, np.radians(8.0))
+            assert tr.sigma_p_m > 0.006 > s0 and not tr.ready(fmap.config)
+        for k in range(40, 60):
+            fmap.update([meas(p1, n, rng, sigma=0.001)], float(k))
+        out[disturb] = (fmap.tracks[tr.id], len(fmap.active()))
+    tr, n_active = out[True]
+    assert n_active == 1 and np.linalg.norm(tr.position_world - p1) < 0.002
+    tr, n_active = out[False]
+    assert np.linalg.norm(tr.position_world - p1) > 0.006   # the old track stayed put

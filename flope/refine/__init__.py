@@ -8,6 +8,8 @@ Filters (:mod:`.filters`): ``"r9"`` — the paper's R⁹ + SVD rotation filter (
 of each measurement aligned to the state; ``"r9-raw"`` without), ``"sphere"`` — the facing
 direction on S² with a tangent-space update. ``benchmarks/bench_refine.py`` compares them on
 the same measurement streams; the default (:data:`DEFAULT_ROTATION_FILTER`) is its winner.
+"r9" and "sphere" fold a reversed facing onto the track's side and let the views vote on the
+side (``MapConfig.rotation_sign_vote``); "r9-raw" is the paper's literal filter.
 """
 
 from .filters import (DEFAULT_ROTATION_FILTER, ROTATION_FILTERS, PositionKF, R9RotationFilter,

@@ -25,6 +25,15 @@ state's by more than ``gate_sigma`` combined standard deviations (and ``gate_min
 rejected once the track has ``gate_after`` updates; ``reset_after`` consecutive rejections
 re-initialise the filter from the latest measurement (a wrong first measurement cannot
 poison a track forever).
+
+Sign flips (``sign_vote=True``, the default): the estimator's facing can come out reversed
+(a petal plane's normal is only an axis; its sign comes from the appearance network, which
+is often wrong for a flower seen from behind). On held-out streams 20-25 % of one flower's
+measurements were reversed, many with a confident 4° depth-derived sigma, and three reversed
+views in a row reset the filter to the wrong side. So each measurement is first folded onto
+the state's hemisphere (its axis is still informative), the filter is updated with the
+folded facing, and the measurement votes for the side it came on; the state turns round
+when the votes say so. The gate then applies to the folded angle (≤ 90°).
 """
 
 from __future__ import annotations
@@ -92,6 +101,10 @@ def align_twist(R_meas: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
     return R_meas @ Rz
 
 
+#: rotating a flower frame by 180° about its own x axis reverses its facing (z) and keeps it proper
+FLIP_Z = np.diag([1.0, -1.0, -1.0])
+
+
 def facing_angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.arccos(np.clip(np.dot(_unit(a), _unit(b)), -1.0, 1.0)))
 
@@ -113,6 +126,11 @@ class PositionKF:
     @classmethod
     def from_measurement(cls, z: np.ndarray, Rz: np.ndarray, **kw) -> "PositionKF":
         return cls(np.asarray(z, float).copy(), np.asarray(Rz, float).copy(), **kw)
+
+    def inflate(self, sigma_m: float) -> None:
+        """Add ``sigma_m``² per axis to the covariance: the flower may have been moved by about
+        that much (an arm passed it), so the next views may pull the estimate that far."""
+        self.P = self.P + float(sigma_m) ** 2 * np.eye(3)
 
     def predict(self, dt_s: float) -> None:
         if dt_s > 0:
@@ -169,6 +187,7 @@ class _RotGate:
     gate_min_deg: float = 35.0
     gate_after: int = 3
     reset_after: int = 3
+    sign_vote: bool = True
 
     def threshold(self, sigma_state: float, sigma_meas: float) -> float:
         return max(np.radians(self.gate_min_deg), self.gate_sigma * float(np.hypot(sigma_state, sigma_meas)))
@@ -189,6 +208,7 @@ class R9RotationFilter:
         self.n_updates = 1
         self.n_rejected = 0
         self.consecutive_rejects = 0
+        self.sign_votes = 1.0      # measurements on the state's side minus those reversed
 
     @property
     def sigma_rad(self) -> float:
@@ -203,12 +223,19 @@ class R9RotationFilter:
     def R_world_flower(self) -> np.ndarray:
         return self.R.copy()
 
+    def inflate(self, sigma_rad: float) -> None:
+        """Add ``sigma_rad``² of facing variance (per tangent axis; see :meth:`sigma_rad`)."""
+        self.P = self.P + (2.0 / 3.0) * float(sigma_rad) ** 2 * np.eye(9)
+
     def predict(self, dt_s: float) -> None:
         if dt_s > 0:
             self.P = self.P + (2.0 / 3.0) * self.q * dt_s * np.eye(9)
 
     def update(self, R_meas: np.ndarray, sigma_rad: float) -> bool:
         Rm = project_to_so3(np.asarray(R_meas, float))
+        reversed_ = self.gate.sign_vote and float(Rm[:, 2] @ self.R[:, 2]) < 0.0
+        if reversed_:
+            Rm = Rm @ FLIP_Z
         if self.align:
             Rm = align_twist(Rm, self.R)
         if self.n_updates >= self.gate.gate_after and \
@@ -216,7 +243,7 @@ class R9RotationFilter:
             self.n_rejected += 1
             self.consecutive_rejects += 1
             if self.consecutive_rejects >= self.gate.reset_after:
-                self.__init__(Rm, sigma_rad, self.q, self.align, self.gate)
+                self.__init__(Rm @ FLIP_Z if reversed_ else Rm, sigma_rad, self.q, self.align, self.gate)
                 return True
             return False
         Rn = (2.0 / 3.0) * sigma_rad ** 2 * np.eye(9)
@@ -227,19 +254,27 @@ class R9RotationFilter:
         self.R = project_to_so3(r.reshape(3, 3))
         self.n_updates += 1
         self.consecutive_rejects = 0
+        if self.gate.sign_vote:
+            self.sign_votes += -1.0 if reversed_ else 1.0
+            if self.sign_votes < 0.0:          # most views say the other side: turn round
+                self.R = self.R @ FLIP_Z
+                self.sign_votes = -self.sign_votes
         return True
 
     def to_json(self) -> dict:
         return {"kind": self.kind, "R": self.R.tolist(), "P": self.P.tolist(), "q": self.q, "align": self.align,
                 "n_updates": self.n_updates, "n_rejected": self.n_rejected,
-                "consecutive_rejects": self.consecutive_rejects}
+                "consecutive_rejects": self.consecutive_rejects, "sign_votes": self.sign_votes,
+                "sign_vote": self.gate.sign_vote}
 
     @classmethod
     def from_json(cls, d: dict) -> "R9RotationFilter":
-        f = cls(np.asarray(d["R"], float), 0.1, float(d["q"]), bool(d["align"]))
+        f = cls(np.asarray(d["R"], float), 0.1, float(d["q"]), bool(d["align"]),
+                gate=_RotGate(sign_vote=bool(d.get("sign_vote", True))))
         f.P = np.asarray(d["P"], float)
         f.n_updates, f.n_rejected = int(d["n_updates"]), int(d["n_rejected"])
         f.consecutive_rejects = int(d["consecutive_rejects"])
+        f.sign_votes = float(d.get("sign_votes", 1.0))
         return f
 
 
@@ -259,6 +294,7 @@ class SphereFacingFilter:
         self.n_updates = 1
         self.n_rejected = 0
         self.consecutive_rejects = 0
+        self.sign_votes = 1.0      # measurements on the state's side minus those reversed
 
     @property
     def sigma_rad(self) -> float:
@@ -272,6 +308,10 @@ class SphereFacingFilter:
     def R_world_flower(self) -> np.ndarray:
         return frame_from_z(self.n)
 
+    def inflate(self, sigma_rad: float) -> None:
+        """Add ``sigma_rad``² of facing variance per tangent axis."""
+        self.P = self.P + float(sigma_rad) ** 2 * np.eye(2)
+
     def predict(self, dt_s: float) -> None:
         if dt_s > 0:
             self.P = self.P + self.q * dt_s * np.eye(2)
@@ -279,12 +319,15 @@ class SphereFacingFilter:
     def update(self, R_or_n: np.ndarray, sigma_rad: float) -> bool:
         a = np.asarray(R_or_n, float)
         m = _unit(a[:, 2] if a.shape == (3, 3) else a)
+        reversed_ = self.gate.sign_vote and float(m @ self.n) < 0.0
+        if reversed_:
+            m = -m
         if self.n_updates >= self.gate.gate_after and \
                 facing_angle(m, self.n) > self.gate.threshold(self.sigma_rad, sigma_rad):
             self.n_rejected += 1
             self.consecutive_rejects += 1
             if self.consecutive_rejects >= self.gate.reset_after:
-                self.__init__(m, sigma_rad, self.q, self.gate)
+                self.__init__(-m if reversed_ else m, sigma_rad, self.q, self.gate)
                 return True
             return False
         nu = self.E.T @ sphere_log(self.n, m)               # innovation in tangent coordinates
@@ -299,20 +342,27 @@ class SphereFacingFilter:
         self.P = 0.5 * (P + P.T)
         self.n_updates += 1
         self.consecutive_rejects = 0
+        if self.gate.sign_vote:
+            self.sign_votes += -1.0 if reversed_ else 1.0
+            if self.sign_votes < 0.0:          # most views say the other side: turn round
+                self.n = -self.n               # same tangent plane: E and P stay valid
+                self.sign_votes = -self.sign_votes
         return True
 
     def to_json(self) -> dict:
         return {"kind": self.kind, "n": self.n.tolist(), "E": self.E.tolist(), "P": self.P.tolist(), "q": self.q,
                 "n_updates": self.n_updates, "n_rejected": self.n_rejected,
-                "consecutive_rejects": self.consecutive_rejects}
+                "consecutive_rejects": self.consecutive_rejects, "sign_votes": self.sign_votes,
+                "sign_vote": self.gate.sign_vote}
 
     @classmethod
     def from_json(cls, d: dict) -> "SphereFacingFilter":
-        f = cls(np.asarray(d["n"], float), 0.1, float(d["q"]))
+        f = cls(np.asarray(d["n"], float), 0.1, float(d["q"]), gate=_RotGate(sign_vote=bool(d.get("sign_vote", True))))
         f.E = np.asarray(d["E"], float)
         f.P = np.asarray(d["P"], float)
         f.n_updates, f.n_rejected = int(d["n_updates"]), int(d["n_rejected"])
         f.consecutive_rejects = int(d["consecutive_rejects"])
+        f.sign_votes = float(d.get("sign_votes", 1.0))
         return f
 
 
@@ -321,13 +371,15 @@ ROTATION_FILTERS = ("sphere", "r9", "r9-raw")
 DEFAULT_ROTATION_FILTER = "sphere"
 
 
-def make_rotation_filter(kind: str, R0: np.ndarray, sigma0_rad: float):
+def make_rotation_filter(kind: str, R0: np.ndarray, sigma0_rad: float, sign_vote: bool = True):
+    """``sign_vote``: fold reversed facings and let the views vote on the side (module
+    docstring); "r9-raw" is the paper's literal filter and never does."""
     if kind == "sphere":
-        return SphereFacingFilter(R0, sigma0_rad)
+        return SphereFacingFilter(R0, sigma0_rad, gate=_RotGate(sign_vote=sign_vote))
     if kind == "r9":
-        return R9RotationFilter(R0, sigma0_rad, align_twist=True)
+        return R9RotationFilter(R0, sigma0_rad, align_twist=True, gate=_RotGate(sign_vote=sign_vote))
     if kind == "r9-raw":
-        return R9RotationFilter(R0, sigma0_rad, align_twist=False)
+        return R9RotationFilter(R0, sigma0_rad, align_twist=False, gate=_RotGate(sign_vote=False))
     raise ValueError(f"unknown rotation filter {kind!r}; choose one of {ROTATION_FILTERS}")
 
 

@@ -43,6 +43,9 @@ TENTATIVE, CONFIRMED, DROPPED = "tentative", "confirmed", "dropped"
 @dataclass
 class MapConfig:
     rotation_filter: str = DEFAULT_ROTATION_FILTER
+    # fold reversed facings onto the track's side and let the views vote on the side
+    # (flope.refine.filters); False: a reversed facing is an outlier like any other
+    rotation_sign_vote: bool = True
     gate_chi2: float = CHI2_3_999
     max_assoc_dist_m: float = 0.04
     pixel_gate_px: float = 12.0          # for measurements without depth (at the frame's resolution)
@@ -169,6 +172,16 @@ class FlowerMap:
         self.autosave_path = None if autosave_path is None else Path(autosave_path)
 
     # ------------------------------------------------------------------ queries
+    def disturb(self, track_id: int, sigma_p_m: float, sigma_r_rad: float = 0.0) -> None:
+        """The flower of ``track_id`` may have been moved (an arm passed within touching
+        distance of its estimate): widen its covariances by these 1-sigma amounts, so it is no
+        longer taken as known that well (``ready``, a blind finish) until views see it again,
+        and those views can move it without being gated out."""
+        tr = self.tracks[track_id]
+        tr.pos.inflate(sigma_p_m)
+        if sigma_r_rad > 0:
+            tr.rot.inflate(sigma_r_rad)
+
     def active(self) -> list[FlowerTrack]:
         return [t for t in self.tracks.values() if t.status != DROPPED]
 
@@ -183,7 +196,8 @@ class FlowerMap:
         tr = FlowerTrack(self.next_id, PositionKF.from_measurement(m.position_world, self._meas_cov(m),
                                                                    q_m2_per_s=self.config.position_q_m2_per_s),
                          make_rotation_filter(self.config.rotation_filter, np.asarray(m.R_world_flower, float),
-                                              float(m.rot_sigma_rad)), born_t=t, last_t=t)
+                                              float(m.rot_sigma_rad), sign_vote=self.config.rotation_sign_vote),
+                         born_t=t, last_t=t)
         if view_dir is not None:
             tr.view_dirs.append(view_dir)
         tid = truth_id(m)
