@@ -112,3 +112,57 @@ def test_petal_plane_trim_ignores_a_mask_bleeding_onto_the_leaf_behind():
     plain, trimmed = fit_petal_plane(depth, mask, K), fit_petal_plane(depth, mask, K, trim_m=0.003)
     assert err(plain) > 4.0
     assert trimmed.valid and err(trimmed) < 1.0 and trimmed.n_points < plain.n_points
+
+
+def _hidden_disc(cover_frac=0.4, W=640, H=360, f=500.0, z=0.20, r=0.015, occluder_z=0.15):
+    """Depth image of a flat flower disc facing the camera, a nearer occluder covering its
+    left ``cover_frac`` of width; returns depth, visible mask, K, the true centre pixel."""
+    K = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1]])
+    c = np.array([W / 2 + 20.3, H / 2 - 10.7])
+    rp = f * r / z
+    yy, xx = np.mgrid[0:H, 0:W]
+    disc = (xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= rp ** 2
+    depth = np.zeros((H, W))
+    depth[disc] = z
+    occ = (xx < c[0] - rp + 2 * rp * cover_frac) & (np.abs(yy - c[1]) < 2 * rp)
+    depth[occ] = occluder_z
+    return depth, disc & ~occ, K, c
+
+
+def test_rim_circle_finds_the_centre_of_a_half_hidden_flower():
+    """A leaf in front hides 40 % of the disc: the visible mask's centre is pulled several
+    pixels to the visible side; the circle through the flower's own outline is on the centre."""
+    from flope.detect.centers import mask_center
+    from flope.pose.uplift import fit_rim_circle
+
+    depth, mask, K, c = _hidden_disc(0.4)
+    hull = mask_center(mask, "hull")
+    assert np.hypot(*(hull - c)) > 5.0
+    fit = fit_rim_circle(depth, mask, K, min_span_deg=120, min_tips=4)
+    assert fit is not None
+    assert np.hypot(*(fit.center_uv - c)) < 1.0
+    assert fit.radius_m == pytest.approx(0.015, rel=0.05)
+    assert 0.4 < fit.silhouette_fraction < 0.9 and fit.span_deg > 180
+    # nothing measurable: no depth at all
+    assert fit_rim_circle(np.zeros_like(depth), mask, K) is None
+
+
+def test_estimator_uses_the_rim_centre_for_a_hidden_flower():
+    """The estimator's centre (and so its 3D point) for the half-hidden disc comes from the
+    outline circle, not from the visible mask's middle."""
+    from types import SimpleNamespace
+
+    from flope.detect.centers import mask_center
+    from flope.estimator.estimator import Estimator, EstimatorConfig
+
+    depth, mask, K, c = _hidden_disc(0.4)
+    rgb = np.zeros(depth.shape + (3,), np.uint8)
+    rgb[mask] = 230
+    ys, xs = np.nonzero(mask)
+    det = SimpleNamespace(boxes=np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], float),
+                          scores=np.ones(1), centers=mask_center(mask, "hull")[None], masks=mask[None])
+    for rim, close in ((True, True), (False, False)):
+        est = Estimator.default(config=EstimatorConfig(center_rim=rim))
+        (m,) = est(rgb, depth, K, np.eye(4), detections=det).measurements
+        assert bool(np.hypot(*(m.center_px - c)) < 1.0) is close
+        assert m.center_source == ("rim" if rim else "detector")

@@ -49,7 +49,8 @@ import numpy as np
 from ..geometry.rotations import project_to_so3
 from ..pose.crops import crop_point_to_image, extract_crops
 from ..pose.infer import DEFAULT_MODEL, Orienter
-from ..pose.uplift import DepthConfig, camera_to_world, fit_petal_plane, mask_depth, point_covariance, pixel_rays, uplift
+from ..pose.uplift import (DepthConfig, camera_to_world, fit_petal_plane, fit_rim_circle, mask_depth, pixel_rays,
+                           point_covariance, uplift)
 from ..views.depth_sensor import DepthSensorConfig
 
 
@@ -96,6 +97,7 @@ class FlowerMeasurement:
     rot_sigma_deg: float
     R_camera_flower_net: np.ndarray | None = None  # PoseNet's own estimate (before the depth refinement)
     orientation_source: str = "net"                 # "net" or "depth+net" (petal-plane normal, sign from PoseNet)
+    center_source: str = "detector"                 # "detector", "net" or "rim" (amodal outline circle)
 
     @property
     def facing_camera(self) -> np.ndarray:
@@ -156,6 +158,15 @@ class EstimatorConfig:
     origin_offset_m: float = 0.0013
     origin_offset_max_deg: float = 30.0
     cup_min_m: float = 5e-5              # petal-cup strength (m) from which the depth decides front / back (tuned on default-plant val views)
+    # amodal centre (flope.pose.uplift.fit_rim_circle): the centre of the circle through the
+    # flower's own petal tips (outline pixels with no nearer occluder just outside), in the
+    # petal plane, replaces the mask's centre when the fit holds and lies within the flower's
+    # apparent radius of it. Training plant validation render (60 views, exact masks,
+    # depth-valid flowers, px at 1280×720, hull centre -> rim centre, mean / median):
+    # 30-50 % visible 9.4 / 10.0 -> 6.7 / 3.8; 50-70 % 5.6 / 3.9 -> 3.9 / 2.1; >= 90 % 3.9 / 1.5 -> 2.6 / 1.2
+    center_rim: bool = True
+    rim_min_span_deg: float = 120.0
+    rim_min_tips: int = 4
 
 
 class Estimator:
@@ -233,6 +244,13 @@ class Estimator:
             bx0, by0 = int(max(0, np.floor(boxes[i, 0]) - 1)), int(max(0, np.floor(boxes[i, 1]) - 1))
             bx1, by1 = int(min(w, np.ceil(boxes[i, 2]) + 1)), int(min(h, np.ceil(boxes[i, 3]) + 1))
             m_roi = masks[i][by0:by1, bx0:bx1]
+            c_src = cfg.center_source
+            if cfg.center_rim and depth_m is not None:
+                rim = fit_rim_circle(depth_m, masks[i], K, cfg.depth, boxes[i], min_span_deg=cfg.rim_min_span_deg,
+                                     min_tips=cfg.rim_min_tips, min_depth_points=15)
+                if rim is not None and np.hypot(*(rim.center_uv - use[i])) < \
+                        K[0, 0] * rim.radius_m / float(rim.center_camera_m[2]):
+                    use[i], c_src = rim.center_uv, "rim"
             md = mask_depth(depth_m, masks[i], use[i], cfg.depth, boxes[i]) if depth_m is not None else None
             if md is not None and md.valid:
                 z = md.depth_m
@@ -273,7 +291,7 @@ class Estimator:
                 mask=masks[i], R_camera_flower=R_c, x_camera_m=x_cam, R_world_flower=R_w,
                 x_world_m=camera_to_world(T, x_cam), depth_valid=valid, depth_m=float(z), depth_source=src,
                 position_cov_camera=cov, position_cov_world=T[:3, :3] @ cov @ T[:3, :3].T, rot_sigma_deg=rot_sigma,
-                R_camera_flower_net=R_cam[i], orientation_source=o_src))
+                R_camera_flower_net=R_cam[i], orientation_source=o_src, center_source=c_src))
         t4 = time.perf_counter()
         t["uplift"] = (t4 - t3) * 1e3
         t["total"] = (t4 - t0) * 1e3

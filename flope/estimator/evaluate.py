@@ -146,6 +146,8 @@ def _stats(x) -> dict:
 def _summary(acc: _Acc, model_bytes: int, cfg: EvalConfig) -> dict:
     tr = np.asarray(acc.trans, np.float64)
     dv = np.asarray(acc.depth_valid, bool)
+    ro = np.asarray(acc.rot, np.float64)
+    ok = (tr < cfg.trans_success_m) & (ro < cfg.rot_success_deg)      # pose successes
     sec = acc.seconds_detect + acc.seconds_estimate
     return {
         "n_views": acc.n_views, "n_true_flowers": acc.n_gt, "n_predictions": acc.n_pred,
@@ -157,6 +159,8 @@ def _summary(acc: _Acc, model_bytes: int, cfg: EvalConfig) -> dict:
         "trans_err_cm": _stats(100 * tr), "trans_err_cm_depth_valid": _stats(100 * tr[dv]),
         "trans_err_cm_depth_invalid": _stats(100 * tr[~dv]), "depth_valid_pct": 100.0 * float(dv.mean()) if len(dv) else None,
         "rot_err_deg": _stats(acc.rot), "rot_err_deg_posenet_only": _stats(acc.rot_net),
+        # the other reading of "means over successes": over the pose successes (< 8 cm, < 60°)
+        "trans_err_cm_pose_success": _stats(100 * tr[ok]), "rot_err_deg_pose_success": _stats(ro[ok]),
         "rot_err_deg_depth_valid": _stats(np.asarray(acc.rot)[dv]) if len(dv) else _stats([]),
         "rot_err_deg_depth_invalid": _stats(np.asarray(acc.rot)[~dv]) if len(dv) else _stats([]),
         "depth_oriented_pct": 100.0 * float(np.mean(acc.depth_oriented)) if acc.depth_oriented else None,
@@ -290,6 +294,9 @@ def format_table1(report: dict) -> str:
     row("  depth-valid / depth-invalid flowers: mean", lambda s: f"{_f(s['rot_err_deg_depth_valid']['mean'])} / "
         f"{_f(s['rot_err_deg_depth_invalid']['mean'])}", "-")
     row("3D success (%) (<8 cm, <60°)", lambda s: _f(s["pose_success_pct"]), "pose_success_pct")
+    row("  over the pose successes only: translation (cm) / rotation (°), mean",
+        lambda s: f"{_f(s['trans_err_cm_pose_success']['mean'])} / {_f(s['rot_err_deg_pose_success']['mean'])}"
+        if "trans_err_cm_pose_success" in s else "-", "-")
     row("FPS (this machine, 2 CPU cores; paper: RTX 3090 Ti)", lambda s: _f(s["fps"], "{:.1f}"), "fps", pfmt="{:.2f}")
     row("Model size (MB)", lambda s: _f(s["model_mb"], "{:.1f}"), "model_mb", pfmt="{:.0f}")
     n = {c: P[c]["n_true_flowers"] for c in cols}

@@ -242,3 +242,110 @@ def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config
     A = np.stack([np.ones_like(u), u, v, u * u + v * v], axis=1)
     kq = float(np.linalg.lstsq(A, hgt, rcond=None)[0][3])
     return PlaneFit(n, planarity, extent, int(len(P)), bool(valid), float(np.sign(kq)), abs(kq) * float(ev[1]))
+
+
+@dataclass
+class RimFit:
+    """The flower's outline circle from its own (unoccluded) petal tips: ``center_uv`` (pixel,
+    flope's pixel-centre convention), ``center_camera_m`` (the circle's centre in the petal
+    plane, camera frame), ``radius_m``, ``span_deg`` (the arc of the circle the tips cover),
+    ``silhouette_fraction`` (share of the mask's outline that is the flower's own edge, not an
+    occluder's), ``n_tips`` (hull points fitted)."""
+
+    center_uv: np.ndarray
+    center_camera_m: np.ndarray
+    radius_m: float
+    span_deg: float
+    silhouette_fraction: float
+    n_tips: int
+
+
+def fit_rim_circle(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config: DepthConfig = DepthConfig(),
+                   box_xyxy: np.ndarray | None = None, ring_px: int = 6, occluder_gap_m: float = 0.006,
+                   min_outline_points: int = 8, min_tips: int = 5, min_span_deg: float = 180.0,
+                   radius_range_m: tuple[float, float] = (0.008, 0.024), min_depth_points: int = 30) -> RimFit | None:
+    """Amodal centre of a partly hidden flower: a circle fitted, in the petal plane, to the
+    petal tips of the part of its outline that is its own edge. The visible mask's centre is
+    pulled toward the visible side when a leaf hides part of the flower (training-plant
+    validation views, exact masks: 5-8 px at 1280×720 for flowers 10-50 % visible); the
+    circle through the remaining tips is not.
+
+    An outline pixel is the flower's own edge unless the depth ``ring_px`` pixels outward (from
+    the outline's centroid) is nearer than the flower's median depth by ``occluder_gap_m`` (an
+    occluder in front) or the pixel lies on the image border. The petal plane is the PCA plane
+    of the mask's valid depth points (within 3 cm of their median); tips = convex-hull vertices
+    of the own-edge pixels, lifted onto the plane along their rays; the circle is the algebraic
+    (Kåsa) fit. None when the depth, the tips (``min_tips``), their arc (``min_span_deg``) or
+    the radius (``radius_range_m``) do not allow a trustworthy fit. ``depth_m`` in
+    ``config.convention`` (z-depth or ray length)."""
+    H, W = mask.shape
+    pad = ring_px + 2
+    if box_xyxy is not None:
+        x0, y0 = int(max(0, np.floor(box_xyxy[0]) - pad)), int(max(0, np.floor(box_xyxy[1]) - pad))
+        x1, y1 = int(min(W, np.ceil(box_xyxy[2]) + pad)), int(min(H, np.ceil(box_xyxy[3]) + pad))
+    else:
+        x0, y0, x1, y1 = 0, 0, W, H
+    m = np.ascontiguousarray(mask[y0:y1, x0:x1], np.uint8)
+    d = np.asarray(depth_m[y0:y1, x0:x1], np.float64)
+    ys, xs = np.nonzero(m)
+    if len(xs) < min_depth_points:
+        return None
+    dz = d[ys, xs]
+    ok = np.isfinite(dz) & (dz >= config.min_depth_m) & (dz <= config.max_depth_m)
+    if ok.sum() < min_depth_points:
+        return None
+    med = float(np.median(dz[ok]))
+    ok &= np.abs(dz - med) < 0.03
+    if ok.sum() < min_depth_points:
+        return None
+    uv_pts = np.stack([xs[ok] + x0, ys[ok] + y0], 1).astype(np.float64)
+    rays = pixel_rays(uv_pts, K)
+    zz = dz[ok]
+    if config.convention == "ray":
+        zz = zz / np.linalg.norm(rays, axis=1)
+    P = rays * zz[:, None]
+    mu = P.mean(0)
+    _, evec = np.linalg.eigh(np.cov((P - mu).T))
+    nrm, e1, e2 = evec[:, 0], evec[:, 2], evec[:, 1]
+    cnts, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cnts:
+        return None
+    pts = np.vstack([c[:, 0, :] for c in cnts]).astype(np.float64)   # (x, y) in the crop
+    if len(pts) < min_outline_points:
+        return None
+    out = pts - pts.mean(0)
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+    q = np.rint(pts + ring_px * out).astype(int)
+    qx, qy = np.clip(q[:, 0], 0, m.shape[1] - 1), np.clip(q[:, 1], 0, m.shape[0] - 1)
+    dq = d[qy, qx]
+    gx, gy = pts[:, 0] + x0, pts[:, 1] + y0
+    border = (gx < 1) | (gy < 1) | (gx > W - 2) | (gy > H - 2)
+    occluded = border | (np.isfinite(dq) & (dq > 0) & (dq < med - occluder_gap_m))
+    own = pts[~occluded]
+    if len(own) < min_outline_points:
+        return None
+    tips = cv2.convexHull(own.astype(np.float32))[:, 0, :].astype(np.float64)
+    if len(tips) < min_tips:
+        return None
+    r_t = pixel_rays(tips + [x0, y0], K)
+    den = r_t @ nrm
+    if np.any(np.abs(den) < 1e-6):
+        return None
+    V = r_t * ((mu @ nrm) / den)[:, None]
+    uv = np.stack([(V - mu) @ e1, (V - mu) @ e2], 1)
+    A = np.c_[2 * uv, np.ones(len(uv))]
+    sol = np.linalg.lstsq(A, (uv ** 2).sum(1), rcond=None)[0]
+    c2 = sol[:2]
+    r2 = float(sol[2] + c2 @ c2)
+    if r2 <= 0:
+        return None
+    radius = float(np.sqrt(r2))
+    ang = np.sort(np.arctan2(uv[:, 1] - c2[1], uv[:, 0] - c2[0]))
+    span = float(np.degrees(2 * np.pi - np.diff(np.r_[ang, ang[0] + 2 * np.pi]).max()))
+    if not (radius_range_m[0] <= radius <= radius_range_m[1]) or span < min_span_deg:
+        return None
+    X = mu + c2[0] * e1 + c2[1] * e2
+    if X[2] <= 0:
+        return None
+    c_uv = np.array([K[0, 0] * X[0] / X[2] + K[0, 1] * X[1] / X[2] + K[0, 2], K[1, 1] * X[1] / X[2] + K[1, 2]])
+    return RimFit(c_uv, X, radius, span, float(1.0 - occluded.mean()), int(len(tips)))
