@@ -123,7 +123,7 @@ def test_blind_finish_only_when_the_map_is_sure(ur5):
         c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
         c.sm.state, c.target, c.live = State.SERVO, 3, goal.copy()
         c.approach_dir = tip[:3, 2].copy()
-        tr = SimpleNamespace(sigma_p_m=sigma, facing_world=-tip[:3, 2])
+        tr = SimpleNamespace(sigma_p_m=sigma, facing_world=-tip[:3, 2], position_world=goal.copy())
         assert com._blind_finish(c, tr, "target occluded from the approach", live) is expect
         assert c.blind is expect
         if expect:
@@ -217,8 +217,35 @@ def test_blind_finish_aims_at_the_clean_position_when_it_is_sure(ur5):
         ur5.q = q_home.copy()
         c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
         c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, goal.copy(), tip[:3, 2].copy()
-        tr = SimpleNamespace(sigma_p_m=0.002, facing_world=-tip[:3, 2],
+        tr = SimpleNamespace(sigma_p_m=0.002, facing_world=-tip[:3, 2], position_world=goal.copy(),
                              clean=SimpleNamespace(x=clean_goal, sigma_m=clean_sigma))
+        assert com._blind_finish(c, tr, "target occluded from the approach")
+        assert np.linalg.norm(ur5.fk_tip()[:3, 3] - (expect + com.cfg.press_m * tip[:3, 2])) < 1e-3
+    ur5.q = q_home
+
+
+def test_blind_finish_aims_at_the_track_with_the_close_view_fused_in(ur5):
+    """blind_aim="fused": the tip goes to the track's estimate as it is now (the close view
+    fused in); "map": to the estimate the approach aimed at (c.live)."""
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine, State
+
+    q_home = ur5.q.copy()
+    tip = ur5.fk_tip()
+    aimed = tip[:3, 3] + 0.05 * tip[:3, 2]
+    side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    now = aimed + 0.003 * side
+    for aim, expect in (("fused", now), ("map", aimed)):
+        com = Commander.__new__(Commander)
+        com.cfg, com.events = CommanderConfig(blind_aim=aim), []
+        com._move = lambda c, q, target=None: setattr(c.arm, "q", q)
+        ur5.q = q_home.copy()
+        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
+        c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, aimed.copy(), tip[:3, 2].copy()
+        tr = SimpleNamespace(sigma_p_m=0.002, facing_world=-tip[:3, 2], position_world=now.copy())
         assert com._blind_finish(c, tr, "target occluded from the approach")
         assert np.linalg.norm(ur5.fk_tip()[:3, 3] - (expect + com.cfg.press_m * tip[:3, 2])) < 1e-3
     ur5.q = q_home
@@ -247,7 +274,91 @@ def test_no_contact_far_off_the_facing(ur5):
         ur5.q = q_home.copy()
         c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
         c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, goal.copy(), tip[:3, 2].copy()
-        tr = SimpleNamespace(sigma_p_m=0.001, facing_world=facing)
+        tr = SimpleNamespace(sigma_p_m=0.001, facing_world=facing, position_world=goal.copy())
         assert com._too_far_off_facing(c, tr) is (not ok)
         assert com._blind_finish(c, tr, "target occluded from the approach") is ok
     ur5.q = q_home
+
+
+def test_a_motion_that_passes_a_mapped_flower_widens_its_track(ur5):
+    """The Commander knows where its arm went: a mapped flower within touching distance of a
+    link (by the map's estimate) may have been pushed, so its covariance is widened; one far
+    away is not, and the target is not widened by the tip that is meant to reach it."""
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine
+    from flope.geometry.rotations import frame_from_z
+    from flope.refine import FlowerMap, MapConfig, Measurement
+
+    q0, q1 = _a_move(ur5)
+    mid = 0.5 * (q0 + q1)
+    pts, radii = arm_polyline(ur5, mid)
+    near, far = pts[-2] + np.array([0.0, 0.0, 0.01]), pts[-2] + np.array([0.0, 0.0, 0.30])
+    for target_is_near in (False, True):
+        fmap = FlowerMap(MapConfig())
+        for k in range(10):
+            fmap.update([Measurement(p, frame_from_z(np.array([0.0, 0.0, 1.0])), np.eye(3) * 1e-6, 0.1,
+                                     True, 0.9, np.zeros(2)) for p in (near, far)], float(k))
+        tr_near, tr_far = sorted(fmap.active(), key=lambda t: np.linalg.norm(t.position_world - near))
+        s_near, s_far = tr_near.sigma_p_m, tr_far.sigma_p_m
+        com = Commander.__new__(Commander)
+        com.cfg, com.events, com.map = CommanderConfig(), [], fmap
+        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
+        com._note_contacts(c, [pts], list(radii), tr_near.id if target_is_near else None)
+        assert tr_far.sigma_p_m == pytest.approx(s_far)
+        if target_is_near:          # only the tip passes it: it is the flower being reached
+            assert tr_near.sigma_p_m == pytest.approx(s_near)
+        else:
+            assert tr_near.sigma_p_m > com.cfg.contact_sigma_m > s_near
+            assert com.events[-1]["event"] == "passed close to a mapped flower"
+
+
+def test_a_back_view_is_not_believed_over_a_track_many_views_agree_on():
+    """A close view whose facing says "back" fails the try, unless the target's track has at
+    least front_trust_track_votes more views on its side than reversed; a track whose filter
+    does not vote (the paper's literal R⁹) or a young one always believes the view."""
+    from flope.commander.run import Commander, CommanderConfig
+    from flope.geometry.rotations import frame_from_z
+    from flope.refine import FlowerMap, MapConfig, Measurement
+
+    def track(n_views, kind="sphere"):
+        fmap = FlowerMap(MapConfig(rotation_filter=kind))
+        for k in range(n_views):
+            fmap.update([Measurement(np.array([0.0, 0.0, 0.5]), frame_from_z(np.array([0.0, -1.0, 0.0])),
+                                     np.eye(3) * 1e-6, 0.1, True, 0.9, np.zeros(2))], float(k))
+        (tr,) = fmap.active()
+        return tr
+
+    com = Commander.__new__(Commander)
+    com.cfg = CommanderConfig(front_trust_track_votes=10)
+    sure, young, raw = track(20), track(4), track(20, "r9-raw")
+    assert sure.side_votes == pytest.approx(20) and raw.side_votes is None
+    assert not com._believe_back_view(sure)
+    assert com._believe_back_view(young) and com._believe_back_view(raw) and com._believe_back_view(None)
+    com.cfg = CommanderConfig(front_trust_track_votes=0)
+    assert com._believe_back_view(sure)
+
+
+def test_approach_goes_round_the_side_the_views_saw_hidden():
+    """The map's views saw the flower a quarter hidden from straight in front and whole from one
+    side: that side's direction is tried first, then those never seen from (in their order),
+    the straight one last."""
+    from flope.commander.run import approach_directions, order_by_visibility
+    from flope.refine.map import FlowerTrack
+
+    facing = np.array([0.0, -1.0, 0.0])
+    dirs = approach_directions(facing, (0.0, 12.0, 24.0))
+    tr = FlowerTrack(0, None, None)
+    tr.seen_from = [[*facing, 0.25]] * 3                                   # hidden from the front
+    side = -dirs[3]                                                       # one 12° tilt's view direction
+    tr.seen_from += [[*side, 0.9]] * 2
+    assert tr.visibility_toward(facing, cone_deg=8.0) == pytest.approx(0.25)
+    assert tr.visibility_toward(facing, cone_deg=20.0) == pytest.approx((3 * 0.25 + 2 * 0.9) / 5)
+    assert np.isnan(tr.visibility_toward(-facing))                        # never seen from behind
+    vis = lambda v: tr.visibility_toward(v, cone_deg=8.0)                   # noqa: E731
+    ordered = order_by_visibility(dirs, vis, 0.5)
+    np.testing.assert_allclose(ordered[0], dirs[3])                      # seen whole from there
+    np.testing.assert_allclose(ordered[-1], dirs[0])                     # straight: a quarter shown
+    rest = [d for i, d in enumerate(dirs) if i not in (0, 3)]
+    assert all(np.allclose(a, b) for a, b in zip(ordered[1:-1], rest)) and len(ordered) == len(dirs)
+    # nothing known: the order is unchanged
+    assert all(np.allclose(a, b) for a, b in zip(order_by_visibility(dirs, lambda v: float("nan"), 0.5), dirs))

@@ -36,7 +36,7 @@ from ..refine.map import FlowerMap, MapConfig
 from ..refine.simulated import OracleNoisyEstimator, OracleNoiseConfig
 from ..robots.arm import Arm
 from ..robots.world import SimWorld
-from .motion import MotionConfig, arm_polyline, plan_motion, via_configurations
+from .motion import MotionConfig, arm_polyline, plan_motion, segment_point_distances, via_configurations
 from .search import CoverageGrid, make_search
 from .states import ArmStateMachine, State
 
@@ -76,6 +76,10 @@ class CommanderConfig:
     # the approach side (its estimate is then biased by cm, and the tip would hit the leaf):
     # the arm gives that flower up instead of rubbing a leaf. 0 disables the check.
     min_visible_fraction: float = 0.5
+    # try first the approach directions from which the map's views saw at least
+    # min_visible_fraction of the flower (FlowerTrack.visibility_toward): a leaf that hides it
+    # from the straight approach is gone round instead of found at the first servo frame
+    approach_by_visibility: bool = True
     # ... unless the map already knows the flower this well (largest 1-sigma of its track's
     # position, from the earlier views): then the close view is not trusted, and the tip goes
     # straight to the map's estimate ("blind" finish). 0 disables: a hidden target is a failed try.
@@ -90,6 +94,10 @@ class CommanderConfig:
     # blind_max_sigma_p_m. Off: UR5 NBV, 10 runs each, no measurable gain (success 87.3 ± 5.4 %
     # with it, 89.0 ± 4.0 % without; blind finishes 51 of 75 and 46 of 62 succeeded)
     blind_use_clean: bool = False
+    # what a blind finish aims at: "fused" = the track once this close view is fused into it
+    # (its centre is the rim circle's, not the visible part's: flope.pose.uplift.fit_rim_circle);
+    # "map" = the estimate the approach aimed at, before the close view
+    blind_aim: str = "fused"
     # when: "first" = at the first hidden view; "second" = from the second try at the flower on,
     # or on the first when no other approach direction is left for this arm (try a sighted
     # finish from another direction first); "last" = only on the flower's last try
@@ -106,6 +114,13 @@ class CommanderConfig:
     # or better blind finish: with True, UR5 NBV (10 runs) gave 93.7 % attempts / 79.5 %
     # success (blind finishes 45 of 86 succeeded), with False 90.5 % / 87.3 % (51 of 75)
     front_needs_depth_facing: bool = False
+    # ... and a close view showing the back is not believed over a track whose views agree on
+    # its flower's side by at least this many (FlowerTrack.side_votes): the live facing is taken
+    # as reversed (the network's sign). UR5 runs before the map's sign vote: 54 of 70 "seen from
+    # behind" were a reversed live facing on a track within 17° of the truth; with it, 9 of 9
+    # (tracks 1-7° off, votes 1-9). UR5 NBV, 10 runs each: votes >= 10 92.1 % attempts / 91.4 %
+    # success, >= 3 89.5 / 93.0, >= 1 92.1 / 90.1 (spread ±4-7). 0: always believe the view
+    front_trust_track_votes: float = 3.0
     press_m: float = 0.001
     approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
     max_attempts_per_track: int = 1
@@ -122,6 +137,14 @@ class CommanderConfig:
     # 3 failures at 27-44° off, successes up to 25°. 0 disables
     max_tip_off_facing_deg: float = 26.0
     blocked_cone_deg: float = 15.0
+    # the arm knows where it went: when a link passed within touching distance of a mapped
+    # flower (its estimate; flower_radius_m + this margin + the link's radius), that flower may
+    # have been pushed, so its track's covariance is widened by contact_sigma_m (position) and
+    # contact_sigma_deg (facing) — not finished blind or approached on the old estimate until
+    # views see it again. 0 disables
+    contact_margin_m: float = 0.004
+    contact_sigma_m: float = 0.006
+    contact_sigma_deg: float = 8.0
     time_budget_s: float = 600.0
     max_frames: int = 400
     patience_views: int = 10
@@ -179,11 +202,27 @@ def approach_directions(facing: np.ndarray, tilts_deg, blocked=(), blocked_cone_
     return out
 
 
+def order_by_visibility(dirs: list[np.ndarray], visibility: Callable[[np.ndarray], float],
+                        min_visible: float) -> list[np.ndarray]:
+    """Approach directions (tip travel, unit) in the order to try them: first those from which
+    the flower is expected to show at least ``min_visible`` of itself (``visibility(view_dir)``,
+    view_dir = flower -> camera = −d), then those never seen from (NaN), each group in the
+    given order; last the rest, best expected first (a leaf hides the flower from that side)."""
+    pred = [visibility(-np.asarray(d, float)) for d in dirs]
+    key = [(0, i) if p >= min_visible else (1, i) if not np.isfinite(p) else (2, -p) for i, p in enumerate(pred)]
+    return [dirs[i] for i in sorted(range(len(dirs)), key=lambda i: key[i])]
+
+
 def plan_pollination(arm: Arm, position: np.ndarray, facing: np.ndarray, standoff_m: float, tilts_deg,
-                     blocked=(), blocked_cone_deg: float = 15.0):
+                     blocked=(), blocked_cone_deg: float = 15.0,
+                     visibility: Callable[[np.ndarray], float] | None = None, min_visible: float = 0.5):
     """(approach direction, q at the standoff) for the first feasible direction, or None.
-    The contact pose must be reachable too. ``blocked``: directions not to use again."""
-    for d in approach_directions(facing, tilts_deg, blocked, blocked_cone_deg):
+    The contact pose must be reachable too. ``blocked``: directions not to use again.
+    ``visibility``: view direction -> expected visible share (:func:`order_by_visibility`)."""
+    dirs = approach_directions(facing, tilts_deg, blocked, blocked_cone_deg)
+    if visibility is not None:
+        dirs = order_by_visibility(dirs, visibility, min_visible)
+    for d in dirs:
         q_c = arm.solve_tip(position, d, max_candidates=1)
         if q_c is None:
             continue
@@ -199,6 +238,8 @@ class Commander:
                  log: "RunLog | None" = None):
         self.world = world
         self.cfg = config or CommanderConfig()
+        if self.cfg.blind_aim not in ("fused", "map"):
+            raise ValueError(f"CommanderConfig.blind_aim must be 'fused' or 'map', got {self.cfg.blind_aim!r}")
         if self.cfg.blind_when not in ("first", "second", "last"):
             raise ValueError(f"CommanderConfig.blind_when must be 'first', 'second' or 'last', got {self.cfg.blind_when!r}")
         self.rng = np.random.default_rng(seed)
@@ -299,6 +340,7 @@ class Commander:
             aim = c.live if c.live is not None else self.map.tracks[target].position_world
             meant = self.world.flower_at(aim, t_end)
         excl = {meant} if meant is not None else set()
+        self._note_contacts(c, polys, radii, target)
         touched = self.world.sweep_contacts(polys, t_end, exclude=excl, radii=radii)
         if meant is not None:
             touched += self.world.sweep_contacts([p[:-2] for p in polys], t_end,
@@ -309,6 +351,29 @@ class Commander:
         c.arm.q = np.asarray(q_to, float).copy()
         c.clock += dur
 
+    def _note_contacts(self, c: _ArmCtx, polys: list[np.ndarray], radii: list[float], target: int | None) -> None:
+        """Widen the tracks of the mapped flowers this motion passed within touching distance
+        of (by the map's estimates; the target only against the links other than the tip rod
+        and camera, which are meant to reach it)."""
+        if self.cfg.contact_sigma_m <= 0:
+            return
+        trs = self.map.active()
+        if not trs:
+            return
+        P = np.stack([t.position_world for t in trs])
+        is_target = np.array([t.id == target for t in trs], bool)
+        lim = self.cfg.flower_radius_m + self.cfg.contact_margin_m
+        hit = np.zeros(len(trs), bool)
+        r = np.asarray(radii, float)
+        for pts in polys:
+            d = segment_point_distances(pts[:-1], pts[1:], P) - r[:, None]      # (S, K)
+            hit |= (d[:-2] < lim).any(0) | (~is_target & (d[-2:] < lim).any(0))
+        for tr, h in zip(trs, hit):
+            if h:
+                self.map.disturb(tr.id, self.cfg.contact_sigma_m, float(np.radians(self.cfg.contact_sigma_deg)))
+                self.events.append({"t": c.clock, "arm": c.arm.name, "event": "passed close to a mapped flower",
+                                    "track": int(tr.id), "state": c.sm.state.value})
+
     # ----------------------------------------------------------------- targets
     def _assign(self, c: _ArmCtx):
         cands = []
@@ -318,7 +383,8 @@ class Commander:
             cands.append((np.linalg.norm(tr.position_world - c.arm.fk_tip()[:3, 3]), tr))
         for _, tr in sorted(cands, key=lambda x: x[0]):
             plan = plan_pollination(c.arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
-                                    self.cfg.approach_tilts_deg, self.blocked.get(tr.id, ()), self.cfg.blocked_cone_deg)
+                                    self.cfg.approach_tilts_deg, self.blocked.get(tr.id, ()), self.cfg.blocked_cone_deg,
+                                    **self._visibility_kw(tr))
             if plan is None:
                 c.unreachable.add(tr.id)
                 continue
@@ -445,8 +511,15 @@ class Commander:
             # a blind finish must not come from behind either)
             face = self._trusted_live_facing(best_m)
             if face is not None and self._seen_from_behind(best, face, T[:3, 3]):
-                self._failed_try(c, "target seen from behind", **self._facing_scores(c, tr, face))
-                return
+                info = dict(self._facing_scores(c, tr, face), side_votes=None if tr is None else tr.side_votes)
+                if not self._believe_back_view(tr):
+                    self.events.append({"t": c.clock, "arm": c.arm.name, "track": c.target,
+                                        "event": "close view shows the back: taken as reversed, the map's side kept",
+                                        **info})
+                    face = -face
+                else:
+                    self._failed_try(c, "target seen from behind", **info)
+                    return
             if c.visible_fraction < self.cfg.min_visible_fraction:
                 if self._blind_allowed(c, tr) and \
                         float(np.linalg.norm(best - c.live)) <= self.cfg.blind_max_disagreement_m and \
@@ -523,13 +596,21 @@ class Commander:
             return True
         blocked = list(self.blocked.get(c.target, ())) + [np.asarray(c.approach_dir, float)]
         return plan_pollination(c.arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
-                                self.cfg.approach_tilts_deg, blocked, self.cfg.blocked_cone_deg) is None
+                                self.cfg.approach_tilts_deg, blocked, self.cfg.blocked_cone_deg,
+                                **self._visibility_kw(tr)) is None
+
+    def _visibility_kw(self, tr) -> dict:
+        """plan_pollination's visibility ordering from the track's views (approach_by_visibility)."""
+        if not self.cfg.approach_by_visibility or self.cfg.min_visible_fraction <= 0 \
+                or not hasattr(tr, "visibility_toward"):
+            return {}
+        return {"visibility": tr.visibility_toward, "min_visible": self.cfg.min_visible_fraction}
 
     def _blind_finish(self, c: _ArmCtx, tr, why: str, live_facing: np.ndarray | None = None) -> bool:
         """The close view does not show the target well enough to steer on, but the map knows
-        it within ``blind_max_sigma_p_m``: move the tip straight to the map's estimate (the
-        one the approach aimed at, before this view was fused) along the approach direction,
-        facing-corrected. Returns False (nothing done) when the map is not that sure, when the
+        it within ``blind_max_sigma_p_m``: move the tip straight to the map's estimate
+        (``blind_aim``: with this close view fused in, or the one the approach aimed at) along
+        the approach direction, facing-corrected. Returns False (nothing done) when the map is not that sure, when the
         close view's facing (``live_facing``, if any) disagrees with the map's by more than
         ``blind_max_facing_disagreement_deg``, or when the goal is out of reach."""
         lim = self.cfg.blind_max_sigma_p_m
@@ -543,6 +624,8 @@ class Commander:
         live0 = c.live
         if self.cfg.blind_use_clean and clean is not None and clean.sigma_m <= lim:
             c.live = clean.x.copy()   # the estimate from the views that showed the whole flower
+        elif self.cfg.blind_aim == "fused":
+            c.live = tr.position_world.copy()   # the close view fused in
         q = self._solve_goal(c, tr, self.cfg.press_m)
         if q is None or self._too_far_off_facing(c, tr):
             c.live = live0
@@ -562,6 +645,13 @@ class Commander:
         if self.cfg.front_needs_depth_facing and getattr(m, "facing_from_depth", None) is False:
             return None
         return np.asarray(m.R_world_flower, float)[:, 2]
+
+    def _believe_back_view(self, tr) -> bool:
+        """Is a close view of the target's back evidence that the track's side is wrong? Not
+        when the track's own views agree on its side by ``front_trust_track_votes`` or more."""
+        votes = None if tr is None else tr.side_votes
+        return not (self.cfg.front_trust_track_votes > 0 and votes is not None
+                    and votes >= self.cfg.front_trust_track_votes)
 
     def _seen_from_behind(self, p_live: np.ndarray, live_facing: np.ndarray, camera_world: np.ndarray) -> bool:
         """Does the close view show the target's back (its facing points away from the camera)?

@@ -105,6 +105,9 @@ class FlowerTrack:
     truth_votes: dict = field(default_factory=dict)  # simulation-only scoring: sim_truth_id -> count
     clean: PositionKF | None = None                 # position from well-visible views only (MapConfig)
     clean_t: float = 0.0                            # time of its last update
+    # (flower->camera unit direction (world), share of the flower the view's mask showed) of
+    # its depth-valid views, last 64: from which sides leaves hide it (visibility_toward)
+    seen_from: list = field(default_factory=list)
 
     @property
     def position_world(self) -> np.ndarray:
@@ -125,6 +128,21 @@ class FlowerTrack:
     @property
     def sigma_r_rad(self) -> float:
         return self.rot.sigma_rad
+
+    def visibility_toward(self, view_dir: np.ndarray, cone_deg: float = 20.0) -> float:
+        """Mean share of the flower that this track's views from within ``cone_deg`` of
+        ``view_dir`` (unit, flower -> camera, world) showed; NaN when none came from there."""
+        if not self.seen_from:
+            return float("nan")
+        a = np.asarray(self.seen_from, float)
+        near = a[:, :3] @ np.asarray(view_dir, float) >= np.cos(np.radians(cone_deg))
+        return float(a[near, 3].mean()) if near.any() else float("nan")
+
+    @property
+    def side_votes(self) -> float | None:
+        """How many more of this track's views showed its flower's facing on the track's side
+        than reversed (``MapConfig.rotation_sign_vote``); None when its filter does not vote."""
+        return float(self.rot.sign_votes) if getattr(self.rot.gate, "sign_vote", False) else None
 
     def confidence(self, cfg: MapConfig) -> float:
         a = (self.sigma_p_m / cfg.sigma_p_ref_m) ** 2 + (self.sigma_r_rad / cfg.sigma_r_ref_rad) ** 2
@@ -148,7 +166,8 @@ class FlowerTrack:
                 "born_t": self.born_t, "last_t": self.last_t, "pollinated": self.pollinated,
                 "attempts": self.attempts, "view_dirs": [list(map(float, v)) for v in self.view_dirs],
                 "truth_votes": {str(k): v for k, v in self.truth_votes.items()},
-                "clean": self.clean.to_json() if self.clean is not None else None, "clean_t": self.clean_t}
+                "clean": self.clean.to_json() if self.clean is not None else None, "clean_t": self.clean_t,
+                "seen_from": [list(map(float, v)) for v in self.seen_from]}
 
     @classmethod
     def from_json(cls, d: dict) -> "FlowerTrack":
@@ -157,7 +176,8 @@ class FlowerTrack:
                    float(d["last_t"]), bool(d["pollinated"]), int(d["attempts"]),
                    [np.asarray(v, float) for v in d["view_dirs"]],
                    {int(k): int(v) for k, v in d["truth_votes"].items()},
-                   PositionKF.from_json(d["clean"]) if d.get("clean") else None, float(d.get("clean_t", 0.0)))
+                   PositionKF.from_json(d["clean"]) if d.get("clean") else None, float(d.get("clean_t", 0.0)),
+                   [list(map(float, v)) for v in d.get("seen_from", [])])
 
 
 class FlowerMap:
@@ -299,12 +319,14 @@ class FlowerMap:
                 if bool(m.depth_valid):
                     tr = self._new_track(m, t, view_dir)
                     self._update_clean(tr, m, camera, world_from_camera)
+                    self._note_view(tr, m, view_dir, camera, world_from_camera)
                     pairs.append((idx_of[k], tr.id))
                     used_tracks.add(tr.id)
                 continue
             if bool(m.depth_valid):
                 tr.pos.update(np.asarray(m.position_world, float), self._meas_cov(m))
                 self._update_clean(tr, m, camera, world_from_camera)
+                self._note_view(tr, m, view_dir, camera, world_from_camera)
             tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
             tr.hits += 1
             tr.consecutive_misses = 0
@@ -354,6 +376,14 @@ class FlowerMap:
         cos = max(abs(float(np.dot(ray, facing))), 0.2)
         f = 0.5 * (camera.fx + camera.fy)
         return area / (np.pi * (f * self.config.flower_radius_m / z) ** 2 * cos)
+
+    def _note_view(self, tr: FlowerTrack, m: MeasurementLike, view_dir, camera, world_from_camera) -> None:
+        if view_dir is None:
+            return
+        vis = self.visible_fraction(m, tr.facing_world, camera, world_from_camera)
+        if np.isfinite(vis):
+            tr.seen_from.append([*map(float, view_dir), float(vis)])
+            del tr.seen_from[:-64]
 
     def _update_clean(self, tr: FlowerTrack, m: MeasurementLike, camera, world_from_camera) -> None:
         thr = self.config.clean_min_visible_fraction
