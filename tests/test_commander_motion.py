@@ -238,7 +238,8 @@ def test_blind_finish_aims_at_the_track_with_the_close_view_fused_in(ur5):
     side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
     side /= np.linalg.norm(side)
     now = aimed + 0.003 * side
-    for aim, expect in (("fused", now), ("map", aimed)):
+    # (a close view far from the map finishes on the map's earlier estimate: aim="map" overrides)
+    for aim, override, expect in (("fused", None, now), ("map", None, aimed), ("fused", "map", aimed)):
         com = Commander.__new__(Commander)
         com.cfg, com.events = CommanderConfig(blind_aim=aim), []
         com._move = lambda c, q, target=None: setattr(c.arm, "q", q)
@@ -246,7 +247,7 @@ def test_blind_finish_aims_at_the_track_with_the_close_view_fused_in(ur5):
         c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
         c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, aimed.copy(), tip[:3, 2].copy()
         tr = SimpleNamespace(sigma_p_m=0.002, facing_world=-tip[:3, 2], position_world=now.copy())
-        assert com._blind_finish(c, tr, "target occluded from the approach")
+        assert com._blind_finish(c, tr, "target occluded from the approach", aim=override)
         assert np.linalg.norm(ur5.fk_tip()[:3, 3] - (expect + com.cfg.press_m * tip[:3, 2])) < 1e-3
     ur5.q = q_home
 

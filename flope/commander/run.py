@@ -85,10 +85,23 @@ class CommanderConfig:
     # straight to the map's estimate ("blind" finish). 0 disables: a hidden target is a failed try.
     blind_max_sigma_p_m: float = 0.0025
     blind_max_facing_disagreement_deg: float = 30.0
-    # ... and only when the close view's (biased, partial) estimate is within this of the map's:
-    # a larger gap means the map is the one that is off (a target the close view does not see
-    # at all is not finished blind: measured, those missed by up to 14 mm)
+    # ... checked only when the close view shows at least this share of the flower (the
+    # facing of a sliver is noise: UR5 runs, a flower given up after three such refusals with
+    # its track 1.3° off and the slivers' 37-69°). UR5 NBV, 10 runs each: 0.15 gave 96.3 %
+    # attempts / 93.7 % success, 0 (always checked) 94.2 / 96.3: fewer blind finishes on
+    # slivers, fewer misses; 0 is the default
+    blind_facing_min_visible: float = 0.0
+    # ... the close view's (partial) estimate within this of the map's is fused into the aim
+    # (blind_aim); a larger gap is a sliver that may not be the target (blind_far_view)
     blind_max_disagreement_m: float = 0.008
+    # ... farther than that: "refuse" (a failed try), or "map": finish blind on the map's
+    # estimate from before this view (the close view, a sliver that may not be the target,
+    # is not fused into the aim). UR5 NBV, 10 runs each: "map" 95.3 % attempts / 95.4 %
+    # success, "refuse" 90.0 / 94.6
+    blind_far_view: str = "map"
+    # ... and a target the close views lose altogether (servo_max_lost frames) is finished blind
+    # on the map's estimate too, when the map is that sure; False: a failed try
+    blind_when_lost: bool = True
     # ... aimed at the track's clean position (fused from the views that showed the whole
     # flower, :class:`~flope.refine.map.MapConfig`) when that is known within
     # blind_max_sigma_p_m. Off: UR5 NBV, 10 runs each, no measurable gain (success 87.3 ± 5.4 %
@@ -180,6 +193,7 @@ class _ArmCtx:
     no_view: int = 0
     vis_checked: bool = False
     blind: bool = False
+    blind_refused: str = ""          # why the last blind finish was not made (run log)
     visible_fraction: float = float("nan")
     approach_err_mm: float = float("nan")   # simulation scoring only: map estimate at the approach vs truth
 
@@ -238,6 +252,8 @@ class Commander:
                  log: "RunLog | None" = None):
         self.world = world
         self.cfg = config or CommanderConfig()
+        if self.cfg.blind_far_view not in ("refuse", "map"):
+            raise ValueError(f"CommanderConfig.blind_far_view must be 'refuse' or 'map', got {self.cfg.blind_far_view!r}")
         if self.cfg.blind_aim not in ("fused", "map"):
             raise ValueError(f"CommanderConfig.blind_aim must be 'fused' or 'map', got {self.cfg.blind_aim!r}")
         if self.cfg.blind_when not in ("first", "second", "last"):
@@ -521,15 +537,21 @@ class Commander:
                     self._failed_try(c, "target seen from behind", **info)
                     return
             if c.visible_fraction < self.cfg.min_visible_fraction:
-                if self._blind_allowed(c, tr) and \
-                        float(np.linalg.norm(best - c.live)) <= self.cfg.blind_max_disagreement_m and \
-                        self._blind_finish(c, tr, "target occluded from the approach", face):
+                far = float(np.linalg.norm(best - c.live)) > self.cfg.blind_max_disagreement_m
+                c.blind_refused = "not on this try" if not self._blind_allowed(c, tr) else \
+                    "close view too far from the map" if far and self.cfg.blind_far_view == "refuse" else ""
+                if not c.blind_refused and self._blind_finish(c, tr, "target occluded from the approach", face,
+                                                              aim="map" if far else None):
                     return
-                self._failed_try(c, "target occluded from the approach", visible_fraction=round(c.visible_fraction, 3))
+                self._failed_try(c, "target occluded from the approach", visible_fraction=round(c.visible_fraction, 3),
+                                 blind_refused=c.blind_refused)
                 return
         if best is None:
             c.lost += 1
             if c.lost > self.cfg.servo_max_lost or c.steps > self.cfg.servo_max_steps:
+                if self.cfg.blind_when_lost and self._blind_allowed(c, tr) and \
+                        self._blind_finish(c, tr, "target lost from the approach", None, aim="map"):
+                    return
                 self._failed_try(c, "target lost", "lost")
             return
         if self.cfg.servo_live == "track" and best_tid == c.target and tr is not None:
@@ -606,7 +628,8 @@ class Commander:
             return {}
         return {"visibility": tr.visibility_toward, "min_visible": self.cfg.min_visible_fraction}
 
-    def _blind_finish(self, c: _ArmCtx, tr, why: str, live_facing: np.ndarray | None = None) -> bool:
+    def _blind_finish(self, c: _ArmCtx, tr, why: str, live_facing: np.ndarray | None = None,
+                      aim: str | None = None) -> bool:
         """The close view does not show the target well enough to steer on, but the map knows
         it within ``blind_max_sigma_p_m``: move the tip straight to the map's estimate
         (``blind_aim``: with this close view fused in, or the one the approach aimed at) along
@@ -615,20 +638,23 @@ class Commander:
         ``blind_max_facing_disagreement_deg``, or when the goal is out of reach."""
         lim = self.cfg.blind_max_sigma_p_m
         if lim <= 0 or tr is None or tr.sigma_p_m > lim or c.live is None:
+            c.blind_refused = "map not sure enough"
             return False
-        if live_facing is not None:
+        if live_facing is not None and not (c.visible_fraction < self.cfg.blind_facing_min_visible):
             cos = float(np.dot(live_facing, tr.facing_world)) / max(float(np.linalg.norm(live_facing)), 1e-12)
             if cos < np.cos(np.radians(self.cfg.blind_max_facing_disagreement_deg)):
+                c.blind_refused = "close view's facing disagrees"
                 return False
         clean = getattr(tr, "clean", None)
         live0 = c.live
         if self.cfg.blind_use_clean and clean is not None and clean.sigma_m <= lim:
             c.live = clean.x.copy()   # the estimate from the views that showed the whole flower
-        elif self.cfg.blind_aim == "fused":
+        elif (aim or self.cfg.blind_aim) == "fused":
             c.live = tr.position_world.copy()   # the close view fused in
         q = self._solve_goal(c, tr, self.cfg.press_m)
         if q is None or self._too_far_off_facing(c, tr):
             c.live = live0
+            c.blind_refused = "goal out of reach" if q is None else "too far off the facing"
             return False
         c.blind = True
         self.events.append({"t": c.clock, "arm": c.arm.name, "event": why + ": blind finish on the map estimate",
