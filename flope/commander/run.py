@@ -100,7 +100,8 @@ class CommanderConfig:
     # success, "refuse" 90.0 / 94.6
     blind_far_view: str = "map"
     # ... and a target the close views lose altogether (servo_max_lost frames) is finished blind
-    # on the map's estimate too, when the map is that sure; False: a failed try
+    # on the map's estimate too, when the map is that sure and its views agree on the flower's
+    # side (front_trust_track_votes: nothing close checks the front); False: a failed try
     blind_when_lost: bool = True
     # ... aimed at the track's clean position (fused from the views that showed the whole
     # flower, :class:`~flope.refine.map.MapConfig`) when that is known within
@@ -549,7 +550,7 @@ class Commander:
         if best is None:
             c.lost += 1
             if c.lost > self.cfg.servo_max_lost or c.steps > self.cfg.servo_max_steps:
-                if self.cfg.blind_when_lost and self._blind_allowed(c, tr) and \
+                if self.cfg.blind_when_lost and self._blind_allowed(c, tr) and not self._believe_back_view(tr) and \
                         self._blind_finish(c, tr, "target lost from the approach", None, aim="map"):
                     return
                 self._failed_try(c, "target lost", "lost")
