@@ -101,8 +101,10 @@ class CommanderConfig:
     blind_far_view: str = "map"
     # ... and a target the close views lose altogether (servo_max_lost frames) is finished blind
     # on the map's estimate too, when the map is that sure and its views agree on the flower's
-    # side (front_trust_track_votes: nothing close checks the front); False: a failed try
-    blind_when_lost: bool = True
+    # side (front_trust_track_votes: nothing close checks the front); False: a failed try.
+    # Off: UR5 NBV, two 10-run sets each, on 94.7 / 94.2 and 93.7 / 91.5 % (attempts / success;
+    # three of its misses went where no flower was any more), off 95.3 / 95.4 and 93.2 / 95.5
+    blind_when_lost: bool = False
     # ... aimed at the track's clean position (fused from the views that showed the whole
     # flower, :class:`~flope.refine.map.MapConfig`) when that is known within
     # blind_max_sigma_p_m. Off: UR5 NBV, 10 runs each, no measurable gain (success 87.3 ± 5.4 %
