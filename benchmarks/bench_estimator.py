@@ -56,7 +56,7 @@ def main() -> None:
         teacher = ExactTeacher()
         detect = teacher.label
         det_name = f"exact teacher (no student: {str(e).splitlines()[0][:80]})"
-    rows = []
+    rows, dets = [], []
     for k, v in enumerate(views[: args.warmup] + views):
         t0 = time.perf_counter()
         d = detect(v)
@@ -67,6 +67,7 @@ def main() -> None:
         r = est.estimate(v.rgb, v.depth_m, v.K, v.world_from_camera, detections=d)
         t2 = time.perf_counter() - (t1b - t1)  # the teacher lookup (if any) is not timed
         if k >= args.warmup:
+            dets.append(d)
             rows.append({"detect": (t1 - t0) * 1e3, **{s: r.timings_ms[s] for s in ("crop", "orient", "uplift")},
                          "total": (t2 - t0) * 1e3, "flowers": len(r)})
     keys = ["detect", "crop", "orient", "uplift", "total"]
@@ -86,6 +87,16 @@ def main() -> None:
     for k in keys:
         print(f"| {k} | {mean[k]:.1f} | {med[k]:.1f} |")
     print(f"FPS: {res['fps_mean']:.1f} (mean frame), {res['fps_median']:.1f} (median frame)")
+    # baseline in the same run: the uplift stage without the amodal rim centre, same detections
+    from dataclasses import replace
+
+    base = Estimator(est.orienter, None, replace(est.config, center_rim=False))
+    up = [base.estimate(v.rgb, v.depth_m, v.K, v.world_from_camera, detections=d).timings_ms["uplift"]
+          for v, d in zip(views, dets)]
+    res["uplift_ms_without_rim_centre"] = float(np.mean(up))
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    print(f"uplift without the rim centre (EstimatorConfig.center_rim=False), same frames: {np.mean(up):.1f} ms "
+          f"(the rim centre costs {mean['uplift'] / max(np.mean(up), 1e-9):.2f}×)")
 
 
 if __name__ == "__main__":
