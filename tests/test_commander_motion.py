@@ -31,6 +31,23 @@ def _a_move(arm):
     return q0, q1
 
 
+def _servo_frame(arm):
+    """The arm's tip pose now, a goal 5 cm ahead along its axis, and a unit vector across it."""
+    tip = arm.fk_tip()
+    side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
+    return tip, tip[:3, 3] + 0.05 * tip[:3, 2], side / np.linalg.norm(side)
+
+
+def _servo_ctx(arm, tip, live):
+    """An arm context in SERVO on target 3, its live estimate ``live``, approaching along the tip axis."""
+    from flope.commander.run import _ArmCtx
+    from flope.commander.states import ArmStateMachine, State
+
+    c = _ArmCtx(arm=arm, sm=ArmStateMachine("ur5"))
+    c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, np.array(live, float), tip[:3, 2].copy()
+    return c
+
+
 def test_a_flower_on_the_direct_line_is_detoured(ur5):
     q0, q1 = _a_move(ur5)
     mid = 0.5 * (q0 + q1)
@@ -98,8 +115,8 @@ def test_blind_finish_only_when_the_map_is_sure(ur5):
     knows it within blind_max_sigma_p_m; otherwise nothing moves (the caller fails the try)."""
     from types import SimpleNamespace
 
-    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
-    from flope.commander.states import ArmStateMachine, State
+    from flope.commander.run import Commander, CommanderConfig
+    from flope.commander.states import State
 
     com = Commander.__new__(Commander)
     com.cfg = CommanderConfig(blind_max_sigma_p_m=0.0025)
@@ -112,17 +129,12 @@ def test_blind_finish_only_when_the_map_is_sure(ur5):
 
     com._move = move
     q_home = ur5.q.copy()
-    tip = ur5.fk_tip()
-    goal = tip[:3, 3] + 0.05 * tip[:3, 2]
+    tip, goal, side = _servo_frame(ur5)
     face = -tip[:3, 2]
-    side = np.cross(face, [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
     tilted = np.cos(np.radians(60)) * face + np.sin(np.radians(60)) * side   # the close view disagrees by 60°
     for sigma, live, expect in ((0.005, None, False), (0.002, tilted, False), (0.002, face, True)):
         ur5.q = q_home.copy()
-        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
-        c.sm.state, c.target, c.live = State.SERVO, 3, goal.copy()
-        c.approach_dir = tip[:3, 2].copy()
+        c = _servo_ctx(ur5, tip, goal)
         tr = SimpleNamespace(sigma_p_m=sigma, facing_world=-tip[:3, 2], position_world=goal.copy())
         assert com._blind_finish(c, tr, "target occluded from the approach", live) is expect
         assert c.blind is expect
@@ -196,8 +208,7 @@ def test_blind_finish_aims_at_the_clean_position_when_it_is_sure(ur5):
     is known within blind_max_sigma_p_m, else to the track's main estimate."""
     from types import SimpleNamespace
 
-    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
-    from flope.commander.states import ArmStateMachine, State
+    from flope.commander.run import Commander, CommanderConfig
 
     com = Commander.__new__(Commander)
     com.cfg = CommanderConfig(blind_max_sigma_p_m=0.0025, blind_use_clean=True)
@@ -208,15 +219,11 @@ def test_blind_finish_aims_at_the_clean_position_when_it_is_sure(ur5):
 
     com._move = move
     q_home = ur5.q.copy()
-    tip = ur5.fk_tip()
-    goal = tip[:3, 3] + 0.05 * tip[:3, 2]
-    side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
+    tip, goal, side = _servo_frame(ur5)
     clean_goal = goal + 0.004 * side
     for clean_sigma, expect in ((0.001, clean_goal), (0.004, goal)):
         ur5.q = q_home.copy()
-        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
-        c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, goal.copy(), tip[:3, 2].copy()
+        c = _servo_ctx(ur5, tip, goal)
         tr = SimpleNamespace(sigma_p_m=0.002, facing_world=-tip[:3, 2], position_world=goal.copy(),
                              clean=SimpleNamespace(x=clean_goal, sigma_m=clean_sigma))
         assert com._blind_finish(c, tr, "target occluded from the approach")
@@ -229,14 +236,10 @@ def test_blind_finish_aims_at_the_track_with_the_close_view_fused_in(ur5):
     fused in); "map": to the estimate the approach aimed at (c.live)."""
     from types import SimpleNamespace
 
-    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
-    from flope.commander.states import ArmStateMachine, State
+    from flope.commander.run import Commander, CommanderConfig
 
     q_home = ur5.q.copy()
-    tip = ur5.fk_tip()
-    aimed = tip[:3, 3] + 0.05 * tip[:3, 2]
-    side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
+    tip, aimed, side = _servo_frame(ur5)
     now = aimed + 0.003 * side
     # (a close view far from the map finishes on the map's earlier estimate: aim="map" overrides)
     for aim, override, expect in (("fused", None, now), ("map", None, aimed), ("fused", "map", aimed)):
@@ -244,8 +247,7 @@ def test_blind_finish_aims_at_the_track_with_the_close_view_fused_in(ur5):
         com.cfg, com.events = CommanderConfig(blind_aim=aim), []
         com._move = lambda c, q, target=None: setattr(c.arm, "q", q)
         ur5.q = q_home.copy()
-        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
-        c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, aimed.copy(), tip[:3, 2].copy()
+        c = _servo_ctx(ur5, tip, aimed)
         tr = SimpleNamespace(sigma_p_m=0.002, facing_world=-tip[:3, 2], position_world=now.copy())
         assert com._blind_finish(c, tr, "target occluded from the approach", aim=override)
         assert np.linalg.norm(ur5.fk_tip()[:3, 3] - (expect + com.cfg.press_m * tip[:3, 2])) < 1e-3
@@ -257,24 +259,19 @@ def test_no_contact_far_off_the_facing(ur5):
     track's −facing: a blind finish is refused there (the caller fails the try)."""
     from types import SimpleNamespace
 
-    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
-    from flope.commander.states import ArmStateMachine, State
+    from flope.commander.run import Commander, CommanderConfig
 
     com = Commander.__new__(Commander)
     com.cfg = CommanderConfig(facing_correction_cone_deg=0.0)   # keep the planned direction
     com.events = []
     com._move = lambda c, q, target=None: setattr(c.arm, "q", q)
     q_home = ur5.q.copy()
-    tip = ur5.fk_tip()
-    goal = tip[:3, 3] + 0.05 * tip[:3, 2]
-    side = np.cross(tip[:3, 2], [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
+    tip, goal, side = _servo_frame(ur5)
     for off_deg, ok in ((20.0, True), (35.0, False)):
         a = np.radians(off_deg)
         facing = -(np.cos(a) * tip[:3, 2] + np.sin(a) * side)     # the flower faces off the tip axis
         ur5.q = q_home.copy()
-        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
-        c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 3, goal.copy(), tip[:3, 2].copy()
+        c = _servo_ctx(ur5, tip, goal)
         tr = SimpleNamespace(sigma_p_m=0.001, facing_world=facing, position_world=goal.copy())
         assert com._too_far_off_facing(c, tr) is (not ok)
         assert com._blind_finish(c, tr, "target occluded from the approach") is ok

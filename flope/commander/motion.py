@@ -68,12 +68,22 @@ def path_hits(arm: Arm, path: list[np.ndarray], flowers_world: np.ndarray, cfg: 
     for q0, q1 in zip(path[:-1], path[1:]):
         for s in np.linspace(0.0, 1.0, cfg.samples + 1)[1:]:
             pts, radii = arm_polyline(arm, q0 + s * (q1 - q0))
-            D = segment_point_distances(pts[:-1], pts[1:], P)           # (S, K)
-            lim = radii[:, None] + cfg.flower_radius_m + cfg.clearance_m
-            touch = D < lim
-            touch[-2:, free] = False                                     # tip rod, camera bracket
-            hit.update(np.nonzero(touch.any(axis=0))[0].tolist())
+            touch = polyline_touches(pts, radii, P, cfg.flower_radius_m + cfg.clearance_m, free)
+            hit.update(np.nonzero(touch)[0].tolist())
     return hit
+
+
+def polyline_touches(pts: np.ndarray, radii: np.ndarray, flowers_world: np.ndarray, reach_m: float,
+                     tip_free: np.ndarray | None = None) -> np.ndarray:
+    """(K,) bool: which of ``flowers_world`` (K, 3) the arm polyline (``pts``, ``radii`` from
+    :func:`arm_polyline`) comes within ``reach_m`` of, from a segment's surface (its radius
+    added). ``tip_free`` (K,): flowers only the links other than the tip rod and the camera
+    bracket (the last two segments) are checked against."""
+    D = segment_point_distances(pts[:-1], pts[1:], np.asarray(flowers_world, float))    # (S, K)
+    touch = D < np.asarray(radii, float)[:, None] + reach_m
+    if tip_free is not None:
+        touch[-2:, np.asarray(tip_free, bool)] = False
+    return touch.any(axis=0)
 
 
 def path_duration(arm: Arm, path: list[np.ndarray]) -> float:

@@ -36,7 +36,7 @@ from ..refine.map import FlowerMap, MapConfig
 from ..refine.simulated import OracleNoisyEstimator, OracleNoiseConfig
 from ..robots.arm import Arm
 from ..robots.world import SimWorld
-from .motion import MotionConfig, arm_polyline, plan_motion, segment_point_distances, via_configurations
+from .motion import MotionConfig, arm_polyline, plan_motion, polyline_touches, via_configurations
 from .search import CoverageGrid, make_search
 from .states import ArmStateMachine, State
 
@@ -381,12 +381,10 @@ class Commander:
             return
         P = np.stack([t.position_world for t in trs])
         is_target = np.array([t.id == target for t in trs], bool)
-        lim = self.cfg.flower_radius_m + self.cfg.contact_margin_m
+        reach = self.cfg.flower_radius_m + self.cfg.contact_margin_m
         hit = np.zeros(len(trs), bool)
-        r = np.asarray(radii, float)
         for pts in polys:
-            d = segment_point_distances(pts[:-1], pts[1:], P) - r[:, None]      # (S, K)
-            hit |= (d[:-2] < lim).any(0) | (~is_target & (d[-2:] < lim).any(0))
+            hit |= polyline_touches(pts, radii, P, reach, tip_free=is_target)
         for tr, h in zip(trs, hit):
             if h:
                 self.map.disturb(tr.id, self.cfg.contact_sigma_m, float(np.radians(self.cfg.contact_sigma_deg)))
@@ -644,8 +642,7 @@ class Commander:
             c.blind_refused = "map not sure enough"
             return False
         if live_facing is not None and not (c.visible_fraction < self.cfg.blind_facing_min_visible):
-            cos = float(np.dot(live_facing, tr.facing_world)) / max(float(np.linalg.norm(live_facing)), 1e-12)
-            if cos < np.cos(np.radians(self.cfg.blind_max_facing_disagreement_deg)):
+            if np.degrees(facing_angle(live_facing, tr.facing_world)) > self.cfg.blind_max_facing_disagreement_deg:
                 c.blind_refused = "close view's facing disagrees"
                 return False
         clean = getattr(tr, "clean", None)
