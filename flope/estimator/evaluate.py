@@ -161,8 +161,8 @@ def _summary(acc: _Acc, model_bytes: int, cfg: EvalConfig) -> dict:
         "rot_err_deg": _stats(acc.rot), "rot_err_deg_posenet_only": _stats(acc.rot_net),
         # the other reading of "means over successes": over the pose successes (< 8 cm, < 60°)
         "trans_err_cm_pose_success": _stats(100 * tr[ok]), "rot_err_deg_pose_success": _stats(ro[ok]),
-        "rot_err_deg_depth_valid": _stats(np.asarray(acc.rot)[dv]) if len(dv) else _stats([]),
-        "rot_err_deg_depth_invalid": _stats(np.asarray(acc.rot)[~dv]) if len(dv) else _stats([]),
+        "rot_err_deg_depth_valid": _stats(ro[dv]) if len(dv) else _stats([]),
+        "rot_err_deg_depth_invalid": _stats(ro[~dv]) if len(dv) else _stats([]),
         "depth_oriented_pct": 100.0 * float(np.mean(acc.depth_oriented)) if acc.depth_oriented else None,
         "pose_success_pct": 100.0 * acc.n_success_pose / max(acc.n_gt, 1),
         "pose_success_pct_of_detected": 100.0 * acc.n_success_pose / max(len(acc.det_err), 1),

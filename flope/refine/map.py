@@ -318,14 +318,12 @@ class FlowerMap:
             if tr is None:
                 if bool(m.depth_valid):
                     tr = self._new_track(m, t, view_dir)
-                    self._update_clean(tr, m, camera, world_from_camera)
                     self._note_view(tr, m, view_dir, camera, world_from_camera)
                     pairs.append((idx_of[k], tr.id))
                     used_tracks.add(tr.id)
                 continue
             if bool(m.depth_valid):
                 tr.pos.update(np.asarray(m.position_world, float), self._meas_cov(m))
-                self._update_clean(tr, m, camera, world_from_camera)
                 self._note_view(tr, m, view_dir, camera, world_from_camera)
             tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
             tr.hits += 1
@@ -378,19 +376,14 @@ class FlowerMap:
         return area / (np.pi * (f * self.config.flower_radius_m / z) ** 2 * cos)
 
     def _note_view(self, tr: FlowerTrack, m: MeasurementLike, view_dir, camera, world_from_camera) -> None:
-        if view_dir is None:
-            return
+        """A depth-valid view of ``tr``: its visible share goes to ``seen_from`` (with the view
+        direction) and, when at least ``clean_min_visible_fraction``, the view updates ``clean``."""
         vis = self.visible_fraction(m, tr.facing_world, camera, world_from_camera)
-        if np.isfinite(vis):
+        if view_dir is not None and np.isfinite(vis):
             tr.seen_from.append([*map(float, view_dir), float(vis)])
             del tr.seen_from[:-64]
-
-    def _update_clean(self, tr: FlowerTrack, m: MeasurementLike, camera, world_from_camera) -> None:
         thr = self.config.clean_min_visible_fraction
-        if thr <= 0:
-            return
-        vis = self.visible_fraction(m, tr.facing_world, camera, world_from_camera)
-        if not (vis >= thr):
+        if thr <= 0 or not (vis >= thr):
             return
         z, R = np.asarray(m.position_world, float), self._meas_cov(m)
         if tr.clean is None:
