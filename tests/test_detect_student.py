@@ -234,7 +234,8 @@ def test_letterbox_undone_exactly():
         pred[0, 5, 0] = 1.0
         return pred, proto
 
-    det = FlowerDetector.from_backend(backend, imgsz=imgsz, conf=0.25, center_method="centroid").detect(np.zeros((H, W, 3), np.uint8))
+    det = FlowerDetector.from_backend(backend, imgsz=imgsz, conf=0.25, center_method="centroid",
+                                      mask_refine=False).detect(np.zeros((H, W, 3), np.uint8))
     assert len(det) == 1 and det.masks.shape == (1, H, W)
     np.testing.assert_allclose(det.boxes[0], [u0 + 0.5 - rad - 2, v0 + 0.5 - rad - 2, u0 + 0.5 + rad + 2, v0 + 0.5 + rad + 2], atol=1e-3)
     yy, xx = np.mgrid[0:H, 0:W]
@@ -242,3 +243,12 @@ def test_letterbox_undone_exactly():
     iou = (truth & det.masks[0]).sum() / (truth | det.masks[0]).sum()
     assert iou > 0.95
     np.testing.assert_allclose(det.centers[0], [u0, v0], atol=0.3)
+    # with the guided refinement (the default) on an image that shows the disc, the mask
+    # stays on it and inside the box
+    img = np.zeros((H, W, 3), np.uint8)
+    img[...] = (40, 110, 35)
+    img[truth] = (235, 220, 225)
+    ref = FlowerDetector.from_backend(backend, imgsz=imgsz, conf=0.25, center_method="centroid").detect(img)
+    assert len(ref) == 1
+    assert (truth & ref.masks[0]).sum() / (truth | ref.masks[0]).sum() > 0.95
+    np.testing.assert_allclose(ref.centers[0], [u0, v0], atol=0.5)

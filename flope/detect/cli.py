@@ -95,6 +95,8 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
                   centers: bool = typer.Option(False, "--centers", help="Also compare the 2D-centre methods on the exact masks."),
                   device: Optional[str] = typer.Option(None), threads: Optional[int] = typer.Option(None),
                   json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
+                  mask_refine: bool = typer.Option(True, "--mask-refine/--raw-masks", help="Refine the student's masks with the guided filter (default) or keep the network's."),
+                  compare_raw: bool = typer.Option(False, "--compare-raw", help="Also evaluate the student with its raw network masks (same run)."),
                   tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's score threshold by detection F1 on DATASET (a validation render of the TRAINING plant) and store it in the checkpoint.")) -> None:
     """Teacher(s) and student side by side on a held-out dataset: table + JSON."""
     from ..io_utils import write_text_atomic
@@ -102,7 +104,8 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
     from .evaluate import VisibilityRule, compare_center_methods, detector_fn, dumps, evaluate_detectors, format_report
 
     try:
-        det = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads)
+        det = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
+                             mask_refine=mask_refine)
         if tune_conf:
             from .evaluate import set_checkpoint_conf, tune_confidence
 
@@ -119,6 +122,10 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
             tt = _teacher(t, dino, sam, "white flower", 0.3, 0.3, device)
             models[f"teacher:{getattr(tt, 'name', t)}"] = tt.label
         models[f"student:{det.backend_name}@{det.imgsz}"] = detector_fn(det)
+        if compare_raw and mask_refine:
+            raw = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
+                                 mask_refine=False)
+            models[f"student:{raw.backend_name}@{raw.imgsz} raw masks"] = detector_fn(raw)
         rule = VisibilityRule(min_visib_fract=min_visib, min_px=min_px)
         report = evaluate_detectors(dataset, models, reference=next(iter(models)), rule=rule, success_px=success_px,
                                     max_views=max_views)

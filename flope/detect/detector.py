@@ -11,7 +11,9 @@ shared by every backend, so backends differ only in the network they run:
 3. confidence threshold, greedy NMS, ``max_det``;
 4. masks: each instance's prototype combination is warped (bilinear, inverse affine of the
    letterbox) straight onto the pixels of its box in the original image and thresholded
-   at 0.5 probability; pixels outside the box are off (as Ultralytics' ``crop_mask``).
+   at 0.5 probability; pixels outside the box are off (as Ultralytics' ``crop_mask``);
+5. (``mask_refine``, default) each mask refined on the image's colour edges by the guided
+   filter (:mod:`flope.detect.mask_refine`), its centre retaken from the refined mask.
 
 Weights: flope's compact checkpoint (``format: flope.detector/1``: the Ultralytics model
 yaml, an fp16 state dict, training metadata), loaded with ``torch.load(weights_only=True)``.
@@ -33,6 +35,7 @@ import numpy as np
 from ..errors import FlopeError, FormatError
 from ._util import flope_cache_dir, pick_device
 from .centers import DEFAULT_CENTER_METHOD, mask_center
+from .mask_refine import GuidedRefineConfig, refine_mask_window
 from .types import Detections
 
 CHECKPOINT_FORMAT = "flope.detector/1"
@@ -295,11 +298,15 @@ class FlowerDetector:
     chosen on a validation render of the training plant, else 0.25), NMS IoU, cap on detections.
     ``center_method``: how the 2D centre is taken from each mask (:mod:`flope.detect.centers`).
     ``device``: None picks CUDA when available. ``threads``: CPU threads (None: library default).
+    ``mask_refine``: refine each mask on the image's colour edges with the guided filter
+    (:mod:`flope.detect.mask_refine`; ``refine_config`` its parameters) and take the centre from
+    the refined mask; False keeps the network's masks (prototypes at 1/4 of the input).
     """
 
     def __init__(self, weights: str | Path | None = None, backend: str = "onnx", imgsz: int | None = None,
                  conf: float | None = None, iou: float = 0.6, max_det: int = 100, center_method: str = DEFAULT_CENTER_METHOD,
-                 device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None):
+                 device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None,
+                 mask_refine: bool = True, refine_config: GuidedRefineConfig | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.weights = Path(weights) if weights else default_weights()
@@ -314,17 +321,21 @@ class FlowerDetector:
         conf = conf if conf is not None else meta.get("conf", 0.25)
         self.conf, self.iou, self.max_det = float(conf), float(iou), int(max_det)
         self.center_method = center_method
+        self.mask_refine = bool(mask_refine)
+        self.refine_config = refine_config or GuidedRefineConfig()
         self.last_timing: dict[str, float] = {}
 
     @classmethod
     def from_backend(cls, backend, imgsz: int = 640, conf: float = 0.25, iou: float = 0.6, max_det: int = 100,
-                     center_method: str = DEFAULT_CENTER_METHOD) -> "FlowerDetector":
+                     center_method: str = DEFAULT_CENTER_METHOD, mask_refine: bool = True,
+                     refine_config: GuidedRefineConfig | None = None) -> "FlowerDetector":
         """A detector around any callable ``x (1, 3, H, W) -> (pred, proto)`` (same layout as the
         exported network): for custom runtimes and for testing the pre/post-processing."""
         self = cls.__new__(cls)
         self.weights, self.backend = None, backend
         self.imgsz, self.conf, self.iou, self.max_det = int(imgsz), float(conf), float(iou), int(max_det)
         self.center_method, self.last_timing = center_method, {}
+        self.mask_refine, self.refine_config = bool(mask_refine), refine_config or GuidedRefineConfig()
         return self
 
     @property
@@ -345,8 +356,39 @@ class FlowerDetector:
         t2 = time.perf_counter()
         det = self.postprocess(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad)
         t3 = time.perf_counter()
-        self.last_timing = {"pre_ms": (t1 - t0) * 1e3, "net_ms": (t2 - t1) * 1e3, "post_ms": (t3 - t2) * 1e3}
+        if self.mask_refine and len(det):
+            det = self.refine(rgb, det, copy=False)
+        t4 = time.perf_counter()
+        self.last_timing = {"pre_ms": (t1 - t0) * 1e3, "net_ms": (t2 - t1) * 1e3, "post_ms": (t3 - t2) * 1e3,
+                            "refine_ms": (t4 - t3) * 1e3}
         return det
+
+    def refine(self, rgb: np.ndarray, det: Detections, copy: bool = True) -> Detections:
+        """``det``'s masks refined on ``rgb``'s colour edges (:func:`refine_mask_window`) and kept
+        inside their boxes (as the network's), centres retaken from them; a mask the filter
+        empties keeps its network mask. Boxes and scores are the network's. ``copy`` False:
+        ``det``'s mask array is refined in place (``detect`` owns it)."""
+        masks = det.masks
+        centers = det.centers.copy()
+        copied = not copy
+        h, w = det.image_size
+        for i in range(len(masks)):
+            x1, y1, x2, y2 = det.boxes[i]
+            u0, v0 = max(int(np.floor(x1)), 0), max(int(np.floor(y1)), 0)
+            u1, v1 = min(int(np.ceil(x2)), w), min(int(np.ceil(y2)), h)
+            got = refine_mask_window(rgb, det.masks[i], det.boxes[i], self.refine_config)
+            if got is None or u1 <= u0 or v1 <= v0:
+                continue
+            (x0, y0), win = got
+            inside = win[v0 - y0:v1 - y0, u0 - x0:u1 - x0]   # the window contains the box
+            if not inside.any():
+                continue
+            if not copied:
+                masks, copied = masks.copy(), True
+            masks[i, v0:v1, u0:u1] = inside
+            c = mask_center(inside, self.center_method)
+            centers[i] = (c[0] + u0, c[1] + v0)
+        return Detections(det.boxes, det.scores, centers, masks, det.image_size)
 
     def postprocess(self, pred: np.ndarray, proto: np.ndarray, image_hw: tuple[int, int], input_hw: tuple[int, int],
                     pad: tuple[float, float]) -> Detections:
