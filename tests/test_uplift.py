@@ -1,5 +1,6 @@
 """Depth uplift: both depth conventions against hand-computed points; invalid depth flagged."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -60,6 +61,25 @@ def test_mask_depth_robust_and_invalid_flagged():
     d3 = d.copy()
     d3[m] = np.nan
     assert not mask_depth(d3, m, np.array([80.0, 60.0])).valid
+
+
+def test_mask_depth_of_a_thin_ragged_mask_erodes_less_instead_of_failing():
+    """Five 2-px-wide petals (a tight mask of a flower's outline): the 7×7 erosion a mask of
+    that area gets would leave no pixel; the depth is read with less erosion, not flagged invalid."""
+    h, w = 120, 160
+    yy, xx = np.mgrid[0:h, 0:w]
+    ang = np.arctan2(yy - 60, xx - 80)
+    rad = np.hypot(xx - 80, yy - 60)
+    m = (rad < 40) & (np.abs(((ang * 5 / (2 * np.pi)) % 1.0) - 0.5) * rad * 2 * np.pi / 5 < 1.0)
+    assert 300 < m.sum() < 600
+    d = np.where(m, 0.3, 0.0).astype(np.float32)
+    md = mask_depth(d, m, np.array([80.0, 60.0]))
+    assert md.valid and abs(md.depth_m - 0.3) < 1e-6 and md.n_valid >= DepthConfig().min_center_pixels
+    # the erosion still applies where it leaves enough: a disc's rim pixels are not read
+    disc = _disc()
+    d2 = np.where(disc, 0.3, 0.0).astype(np.float32)
+    d2[disc & ~cv2.erode(disc.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)] = 0.45
+    assert abs(mask_depth(d2, disc, None).depth_m - 0.3) < 1e-6
 
 
 def test_point_covariance_grows_with_depth():

@@ -105,13 +105,17 @@ def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | No
     n_px = int(np.count_nonzero(mask))
     if n_px == 0:
         return MaskDepth(float("nan"), False, 0, float("nan"), "none")
-    m = mask.astype(np.uint8)
+    m0 = mask.astype(np.uint8)
     d = np.asarray(depth_m, np.float32)
+    in_range = (d >= config.min_depth_m) & (d <= config.max_depth_m)  # NaN fails both comparisons
     r_eq = np.sqrt(n_px / np.pi)
-    k = int(min(config.erode_px, max(0, np.floor(r_eq / 4))))
-    if k > 0:
-        m = cv2.erode(m, np.ones((2 * k + 1, 2 * k + 1), np.uint8))
-    ok = (m > 0) & (d >= config.min_depth_m) & (d <= config.max_depth_m)  # NaN fails both comparisons
+    # erode (stereo depth is unreliable at the edges), less when that would leave too few valid
+    # pixels (a thin or ragged outline: a tight mask of the petals loses all to a 7×7 kernel)
+    for k in range(int(min(config.erode_px, max(0, np.floor(r_eq / 4)))), -1, -1):
+        m = cv2.erode(m0, np.ones((2 * k + 1, 2 * k + 1), np.uint8)) if k > 0 else m0
+        ok = (m > 0) & in_range
+        if np.count_nonzero(ok) >= config.min_pixels:
+            break
     ys, xs = np.nonzero(ok)
     vals_all = d[ys, xs]
     if center_uv is not None and np.all(np.isfinite(center_uv)):
