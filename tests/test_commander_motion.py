@@ -360,3 +360,83 @@ def test_approach_goes_round_the_side_the_views_saw_hidden():
     assert all(np.allclose(a, b) for a, b in zip(ordered[1:-1], rest)) and len(ordered) == len(dirs)
     # nothing known: the order is unchanged
     assert all(np.allclose(a, b) for a, b in zip(order_by_visibility(dirs, lambda v: float("nan"), 0.5), dirs))
+
+
+def test_a_flower_at_the_edge_of_reach_is_planned_by_the_fallback_directions(ur5):
+    """None of the 13 standard directions reaches this flower (found by a random search over
+    UR5 poses); one of the finer fallback directions does, within the contact limit."""
+    position = np.array([-0.1987, -0.301, 0.4441])
+    facing = np.array([-0.4739, -0.5344, 0.6999])
+    facing /= np.linalg.norm(facing)
+    q_keep = ur5.q.copy()
+    assert plan_pollination(ur5, position, facing, 0.06, (0.0, 12.0, 24.0)) is None
+    got = plan_pollination(ur5, position, facing, 0.06, (0.0, 12.0, 24.0), fallback_tilts_deg=(6.0, 12.0, 18.0, 24.0, 26.0))
+    assert got is not None
+    d, q_s = got
+    assert np.degrees(np.arccos(np.clip(d @ -facing, -1, 1))) <= 26.0 + 1e-6
+    T = ur5.fk_tip(q_s)                                 # the standoff pose, tip along d
+    np.testing.assert_allclose(T[:3, 3], position - 0.06 * d, atol=2e-3)
+    assert T[:3, 2] @ d > np.cos(np.radians(1.0))
+    ur5.q = q_keep
+
+
+def test_servo_turns_as_far_toward_the_facing_as_the_arm_reaches(ur5):
+    """_solve_goal at the edge of reach (the flower above, planned 24° off its −facing): the
+    halfway turn toward −facing is out of the UR5's reach; the bisection finds the largest
+    reachable turn between (without it the tip stays on the planned direction)."""
+    from flope.commander.run import Commander, CommanderConfig, _ArmCtx
+    from flope.commander.states import ArmStateMachine, State
+    from types import SimpleNamespace
+
+    position = np.array([-0.1987, -0.301, 0.4441])
+    facing = np.array([-0.4739, -0.5344, 0.6999])
+    facing /= np.linalg.norm(facing)
+    q_keep = ur5.q.copy()
+    d, q_s = plan_pollination(ur5, position, facing, 0.06, (0.0, 12.0, 24.0), fallback_tilts_deg=(6.0, 12.0, 18.0, 24.0, 26.0))
+    off = {}
+    for bisect in (0, 3):
+        ur5.q = q_s.copy()
+        com = Commander.__new__(Commander)
+        com.cfg = CommanderConfig(facing_correction_bisect=bisect)
+        c = _ArmCtx(arm=ur5, sm=ArmStateMachine("ur5"))
+        c.sm.state, c.target, c.live, c.approach_dir = State.SERVO, 1, position.copy(), d.copy()
+        tr = SimpleNamespace(facing_world=facing, position_world=position)
+        q = com._solve_goal(c, tr, 0.001)
+        assert q is not None
+        T = ur5.fk_tip(q)
+        assert T[:3, 2] @ c.approach_dir > np.cos(np.radians(1.0))
+        np.testing.assert_allclose(T[:3, 3], position + 0.001 * c.approach_dir, atol=2e-3)
+        off[bisect] = np.degrees(np.arccos(np.clip(c.approach_dir @ -facing, -1, 1)))
+    half = np.degrees(np.arccos(np.clip((d - facing) / np.linalg.norm(d - facing) @ -facing, -1, 1)))
+    assert abs(off[0] - 24.0) < 0.5                      # the halfway turn is out of reach
+    assert half + 0.5 < off[3] < off[0] - 3.0, off       # turned part of the way
+    ur5.q = q_keep
+
+
+def test_contact_off_a_refined_facing_is_replanned_not_failed(ur5):
+    """The servo reached contact on a direction planned on a facing the close views have since
+    refined: the arm backs out and approaches again on the refined facing (once per try), with
+    no failed try and the direction not blocked."""
+    from types import SimpleNamespace
+
+    from flope.commander.run import Commander, CommanderConfig
+    from flope.commander.states import State
+
+    q_home = ur5.q.copy()
+    tip, goal, side = _servo_frame(ur5)
+    refined = -(np.cos(np.radians(35)) * tip[:3, 2] + np.sin(np.radians(35)) * side)  # 35° off the tip axis
+    tr = SimpleNamespace(facing_world=refined, position_world=goal.copy(), sigma_p_m=0.001)
+    com = Commander.__new__(Commander)
+    com.cfg = CommanderConfig()
+    com.events, com.blocked, com.failed_tries = [], {}, {}
+    com._move = lambda c, q, target=None: setattr(c.arm, "q", q)
+    c = _servo_ctx(ur5, tip, goal)
+    assert com._too_far_off_facing(c, tr)
+    assert com._replan(c, tr)
+    assert c.sm.state == State.APPROACH and c.replans == 1
+    assert np.degrees(np.arccos(np.clip(c.approach_dir @ -refined, -1, 1))) <= 26.0
+    assert c.pending_q is not None and not com.blocked and not com.failed_tries
+    assert com.events[-1]["event"] == "approach replanned on the refined facing"
+    c.sm.state = State.SERVO
+    assert not com._replan(c, tr)                      # at most once per try
+    ur5.q = q_home

@@ -10,6 +10,7 @@ def test_scripted_run_search_pollinate_search_done():
     script = [("view", State.SEARCH), ("view", State.SEARCH), ("target", State.APPROACH), ("reached", State.SERVO),
               ("step", State.SERVO), ("step", State.SERVO), ("contact", State.RUB), ("rubbed", State.RETREAT),
               ("retreated", State.SEARCH), ("target", State.APPROACH), ("reached", State.SERVO),
+              ("replan", State.APPROACH), ("reached", State.SERVO),
               ("lost", State.RETREAT), ("retreated", State.SEARCH), ("target", State.APPROACH),
               ("unreachable", State.SEARCH), ("finished", State.DONE)]
     for t, (ev, expect) in enumerate(script):

@@ -139,6 +139,12 @@ class CommanderConfig:
     front_trust_track_votes: float = 3.0
     press_m: float = 0.001
     approach_tilts_deg: tuple = (0.0, 12.0, 24.0)
+    # when none of those directions is feasible: these tilts at 12 azimuths, up to the contact
+    # limit max_tip_off_facing_deg (a flower at the edge of the arm's reach; UR5, default plant:
+    # flower 5 is reachable from 1 of the 13 directions above, at 24°, and a track 3° off its
+    # facing found none and was marked unreachable). The same planner decides which flowers
+    # count as reachable (on the true poses; on the UR5 the same 19 of 22 flowers either way)
+    approach_fallback_tilts_deg: tuple = (6.0, 12.0, 18.0, 24.0, 26.0)
     max_attempts_per_track: int = 1
     # an approach that failed (target occluded, seen from behind, lost, servo goal out of
     # reach) blocks that direction for the flower; the next try comes from a direction at
@@ -147,11 +153,22 @@ class CommanderConfig:
     # the servo turns the tip toward the refined −facing when they are this close (a facing
     # estimate farther off is not trusted over the planned direction)
     facing_correction_cone_deg: float = 30.0
+    # when the halfway turn is out of reach, the largest turn toward it that is reachable is
+    # found by this many bisection steps (0: the planned direction unturned). A flower at the
+    # edge of the arm's reach (UR5: flower 5 of the default plant, reachable from one 24°-tilted
+    # direction of 13) otherwise met the contact check 24-27° off its facing
+    facing_correction_bisect: int = 3
     # no contact when the tip would meet the flower more than this off the track's −facing
     # (the pollinator must come within the criteria's 30°; the track's facing is known to a
     # few degrees): the try fails and another direction is tried. UR5 runs (5, before this):
     # 3 failures at 27-44° off, successes up to 25°. 0 disables
     max_tip_off_facing_deg: float = 26.0
+    # ... unless the track's facing moved during the servo (the close views refined it) and
+    # another direction is feasible on the refined facing: the arm backs out and approaches
+    # again from there, at most this many times per try (not a failed try: the direction was
+    # planned on a stale facing). UR5 runs: flower 5 of the default plant, reachable from one
+    # direction only, planned on a facing 17° off that the servo refined to 3°, then given up
+    max_replans_per_try: int = 1
     blocked_cone_deg: float = 15.0
     # the arm knows where it went: when a link passed within touching distance of a mapped
     # flower (its estimate; flower_radius_m + this margin + the link's radius), that flower may
@@ -173,6 +190,7 @@ class CommanderConfig:
     def to_json(self) -> dict:
         d = {k: v for k, v in self.__dict__.items() if k not in ("criteria", "faults", "motion")}
         d["approach_tilts_deg"] = list(self.approach_tilts_deg)
+        d["approach_fallback_tilts_deg"] = list(self.approach_fallback_tilts_deg)
         d["criteria"] = dict(self.criteria.__dict__)
         d["faults"] = dict(self.faults.__dict__)
         d["motion"] = dict(self.motion.__dict__)
@@ -194,6 +212,7 @@ class _ArmCtx:
     unreachable: set = field(default_factory=set)
     pending_q: np.ndarray | None = None
     no_view: int = 0
+    replans: int = 0
     vis_checked: bool = False
     blind: bool = False
     blind_refused: str = ""          # why the last blind finish was not made (run log)
@@ -201,17 +220,18 @@ class _ArmCtx:
     approach_err_mm: float = float("nan")   # simulation scoring only: map estimate at the approach vs truth
 
 
-def approach_directions(facing: np.ndarray, tilts_deg, blocked=(), blocked_cone_deg: float = 15.0) -> list[np.ndarray]:
-    """Tip directions to try: −facing first, then tilted by each angle at 6 azimuths; none
-    within ``blocked_cone_deg`` of a ``blocked`` direction (one that failed before)."""
+def approach_directions(facing: np.ndarray, tilts_deg, blocked=(), blocked_cone_deg: float = 15.0,
+                        azimuths: int = 6) -> list[np.ndarray]:
+    """Tip directions to try: −facing first, then tilted by each angle at ``azimuths``
+    azimuths; none within ``blocked_cone_deg`` of a ``blocked`` direction (one that failed before)."""
     d0 = -np.asarray(facing, float)
     out = [d0]
     E = tangent_basis(d0)
     for t in tilts_deg:
         if t <= 0:
             continue
-        for k in range(6):
-            a = 2 * np.pi * k / 6
+        for k in range(azimuths):
+            a = 2 * np.pi * k / azimuths
             out.append(sphere_exp(d0, np.radians(t) * (np.cos(a) * E[:, 0] + np.sin(a) * E[:, 1])))
     if len(blocked):
         cos_min = np.cos(np.radians(blocked_cone_deg))
@@ -232,20 +252,31 @@ def order_by_visibility(dirs: list[np.ndarray], visibility: Callable[[np.ndarray
 
 def plan_pollination(arm: Arm, position: np.ndarray, facing: np.ndarray, standoff_m: float, tilts_deg,
                      blocked=(), blocked_cone_deg: float = 15.0,
-                     visibility: Callable[[np.ndarray], float] | None = None, min_visible: float = 0.5):
+                     visibility: Callable[[np.ndarray], float] | None = None, min_visible: float = 0.5,
+                     fallback_tilts_deg=(), fallback_azimuths: int = 12):
     """(approach direction, q at the standoff) for the first feasible direction, or None.
     The contact pose must be reachable too. ``blocked``: directions not to use again.
-    ``visibility``: view direction -> expected visible share (:func:`order_by_visibility`)."""
+    ``visibility``: view direction -> expected visible share (:func:`order_by_visibility`).
+    ``fallback_tilts_deg``: when none of the directions is feasible, these tilts at
+    ``fallback_azimuths`` azimuths are tried too (a flower at the edge of the arm's reach)."""
     dirs = approach_directions(facing, tilts_deg, blocked, blocked_cone_deg)
     if visibility is not None:
         dirs = order_by_visibility(dirs, visibility, min_visible)
-    for d in dirs:
-        q_c = arm.solve_tip(position, d, max_candidates=1)
-        if q_c is None:
-            continue
-        q_s = arm.solve_tip(position - standoff_m * d, d, q0=q_c, max_candidates=1, keep_twist=True)
-        if q_s is not None:
-            return d, q_s
+    tried = list(dirs)
+    for stage in range(2):
+        for d in dirs:
+            q_c = arm.solve_tip(position, d, max_candidates=1)
+            if q_c is None:
+                continue
+            q_s = arm.solve_tip(position - standoff_m * d, d, q0=q_c, max_candidates=1, keep_twist=True)
+            if q_s is not None:
+                return d, q_s
+        if stage or not len(fallback_tilts_deg):
+            break
+        dirs = [d for d in approach_directions(facing, fallback_tilts_deg, blocked, blocked_cone_deg, fallback_azimuths)
+                if all(float(np.dot(d, t)) < 1.0 - 1e-9 for t in tried)]
+        if visibility is not None:
+            dirs = order_by_visibility(dirs, visibility, min_visible)
     return None
 
 
@@ -399,9 +430,7 @@ class Commander:
                 continue
             cands.append((np.linalg.norm(tr.position_world - c.arm.fk_tip()[:3, 3]), tr))
         for _, tr in sorted(cands, key=lambda x: x[0]):
-            plan = plan_pollination(c.arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
-                                    self.cfg.approach_tilts_deg, self.blocked.get(tr.id, ()), self.cfg.blocked_cone_deg,
-                                    **self._visibility_kw(tr))
+            plan = self._plan(c.arm, tr, self.blocked.get(tr.id, ()))
             if plan is None:
                 c.unreachable.add(tr.id)
                 continue
@@ -426,6 +455,7 @@ class Commander:
                 tr, (d, q_s) = got
                 self.claims[tr.id] = c.arm.name
                 c.target, c.approach_dir, c.standoff = tr.id, d, self.cfg.standoff_m
+                c.replans = 0
                 c.sm.on("target", c.clock)
                 c.pending_q = q_s
                 return
@@ -566,16 +596,41 @@ class Commander:
             self._failed_try(c, "servo goal unreachable")
             return
         if contact and self._too_far_off_facing(c, tr):
-            self._failed_try(c, "approach too far off the facing")
+            if not self._replan(c, tr):
+                self._failed_try(c, "approach too far off the facing")
             return
         self._move(c, q, target=c.target)
         c.sm.on("contact" if contact else "step", c.clock)
 
+    def _replan(self, c: _ArmCtx, tr) -> bool:
+        """The contact would come too far off the track's (refined) facing: plan the approach
+        again on that facing (:func:`plan_pollination`, the flower's blocked directions kept
+        out); if one is feasible, back the tip out along its axis and go to APPROACH.
+        At most ``max_replans_per_try`` per try; False: nothing done."""
+        if tr is None or c.replans >= self.cfg.max_replans_per_try:
+            return False
+        plan = self._plan(c.arm, tr, self.blocked.get(c.target, ()))
+        if plan is None:
+            return False
+        d, q_s = plan
+        tip = c.arm.fk_tip()
+        q_b = c.arm.solve_tip(tip[:3, 3] - self.cfg.standoff_m * tip[:3, 2], tip[:3, 2], q0=c.arm.q,
+                              max_candidates=1, keep_twist=True)
+        if q_b is not None:
+            self._move(c, q_b, target=c.target)
+        self.events.append({"t": c.clock, "arm": c.arm.name, "event": "approach replanned on the refined facing",
+                            "track": c.target, "turn_deg": round(float(np.degrees(facing_angle(d, c.approach_dir))), 1)})
+        c.replans += 1
+        c.approach_dir, c.pending_q, c.standoff = d, q_s, self.cfg.standoff_m
+        c.sm.on("replan", c.clock)
+        return True
+
     def _solve_goal(self, c: _ArmCtx, tr, along_m: float) -> np.ndarray | None:
         """Joints with the tip at ``c.live + along_m · d`` pointing along d, d = the approach
-        direction facing-corrected (:meth:`_facing_corrected`), or the planned one when the
-        correction turned the tip out of reach; sets ``c.approach_dir`` to the d used. None:
-        neither is reachable (``c.approach_dir`` left at the planned direction)."""
+        direction facing-corrected (:meth:`_facing_corrected`), or, when that turn is out of
+        reach, the largest reachable part of it (``facing_correction_bisect`` bisection steps;
+        the planned direction at worst); sets ``c.approach_dir`` to the d used. None: the
+        planned direction is out of reach too (``c.approach_dir`` left at it)."""
         d_planned = c.approach_dir.copy()
         c.approach_dir = self._facing_corrected(d_planned, tr)
 
@@ -584,8 +639,20 @@ class Commander:
 
         q = solve(c.approach_dir)
         if q is None and not np.allclose(c.approach_dir, d_planned):
+            d_half = c.approach_dir
             c.approach_dir = d_planned
             q = solve(c.approach_dir)
+            # the largest reachable turn toward the halfway direction (bisection on the blend)
+            lo, hi = 0.0, 1.0
+            for _ in range(self.cfg.facing_correction_bisect if q is not None else 0):
+                mid = 0.5 * (lo + hi)
+                d = (1.0 - mid) * d_planned + mid * d_half
+                d = d / np.linalg.norm(d)
+                q_mid = solve(d)
+                if q_mid is None:
+                    hi = mid
+                else:
+                    lo, q, c.approach_dir = mid, q_mid, d
         return q
 
     def _facing_corrected(self, approach_dir: np.ndarray, tr) -> np.ndarray:
@@ -618,9 +685,13 @@ class Commander:
         if tr is None or self.failed_tries.get(c.target, 0) + 1 >= self.cfg.max_tries_per_track:
             return True
         blocked = list(self.blocked.get(c.target, ())) + [np.asarray(c.approach_dir, float)]
-        return plan_pollination(c.arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
+        return self._plan(c.arm, tr, blocked) is None
+
+    def _plan(self, arm: Arm, tr, blocked) -> tuple[np.ndarray, np.ndarray] | None:
+        """:func:`plan_pollination` on the track's estimate with this Commander's settings."""
+        return plan_pollination(arm, tr.position_world, tr.facing_world, self.cfg.standoff_m,
                                 self.cfg.approach_tilts_deg, blocked, self.cfg.blocked_cone_deg,
-                                **self._visibility_kw(tr)) is None
+                                fallback_tilts_deg=self.cfg.approach_fallback_tilts_deg, **self._visibility_kw(tr))
 
     def _visibility_kw(self, tr) -> dict:
         """plan_pollination's visibility ordering from the track's views (approach_by_visibility)."""
@@ -816,7 +887,8 @@ def reachable_flowers(world: SimWorld, arms: list[Arm], cfg: CommanderConfig) ->
         c, R = world.flower_pose(fid, 0.0)
         for a in arms:
             q_keep = a.q.copy()
-            ok = plan_pollination(a, c, R[:, 2], cfg.standoff_m, cfg.approach_tilts_deg) is not None
+            ok = plan_pollination(a, c, R[:, 2], cfg.standoff_m, cfg.approach_tilts_deg,
+                                  fallback_tilts_deg=cfg.approach_fallback_tilts_deg) is not None
             a.q = q_keep
             if ok:
                 out.setdefault(fid, []).append(a.name)

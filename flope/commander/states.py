@@ -2,7 +2,9 @@
 
 SEARCH ↔ POLLINATE, where POLLINATE = APPROACH (rough localisation: stop ``standoff`` short
 of the map's estimate) → SERVO (visual servoing on live estimates) → RUB → RETREAT, then back
-to SEARCH; DONE when nothing is left (or time ran out); FAILED when the arm faults.
+to SEARCH (SERVO → APPROACH again when the contact would come too far off the facing the
+close views have refined, and another direction is feasible); DONE when nothing is left (or
+time ran out); FAILED when the arm faults.
 Events outside the table raise :class:`IllegalTransition`.
 """
 
@@ -36,6 +38,7 @@ TRANSITIONS: dict[tuple[State, str], State] = {
     (State.SERVO, "contact"): State.RUB,
     (State.SERVO, "lost"): State.RETREAT,
     (State.SERVO, "unreachable"): State.RETREAT,
+    (State.SERVO, "replan"): State.APPROACH,
     (State.RUB, "rubbed"): State.RETREAT,
     (State.RETREAT, "retreated"): State.SEARCH,
 }
