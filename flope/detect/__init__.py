@@ -6,7 +6,9 @@
   :func:`teacher_quality`.
 - Student: :func:`export_yolo_seg` (BOP + labels -> Ultralytics YOLO-seg dataset),
   :func:`train_detector` (YOLO11n-seg, offline), :class:`FlowerDetector` (PyTorch / ONNX
-  Runtime / OpenVINO backends, results at the image's own resolution), :func:`export_onnx`.
+  Runtime / OpenVINO backends, results at the image's own resolution), :func:`export_onnx`;
+  its masks refined on the image's colour edges by the guided filter (:mod:`.mask_refine`:
+  :func:`refine_masks_guided`, :func:`guided_filter_rgb` and its slow twin).
 - Measurement (:mod:`.evaluate`): :func:`evaluate_detectors` (detection error, success rate,
   precision, recall, mask mAP, DICE), :func:`compare_center_methods`.
 
@@ -24,6 +26,8 @@ _LAZY = {
     "convert_ultralytics_checkpoint": "detector", "load_checkpoint": "detector",
     "evaluate_detectors": "evaluate", "compare_center_methods": "evaluate", "VisibilityRule": "evaluate",
     "format_report": "evaluate", "write_synthetic_dataset": "synthetic",
+    "refine_masks_guided": "mask_refine", "refine_mask_guided": "mask_refine", "guided_filter_rgb": "mask_refine",
+    "guided_filter_rgb_reference": "mask_refine", "GuidedRefineConfig": "mask_refine",
 }
 
 __all__ = ["Detections", "CENTER_METHODS", "DEFAULT_CENTER_METHOD", "mask_center", "mask_centers", *_LAZY]
