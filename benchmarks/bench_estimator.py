@@ -97,6 +97,23 @@ def main() -> None:
     Path(args.out).write_text(json.dumps(res, indent=2))
     print(f"uplift without the rim centre (EstimatorConfig.center_rim=False), same frames: {np.mean(up):.1f} ms "
           f"(the rim centre costs {mean['uplift'] / max(np.mean(up), 1e-9):.2f}×)")
+    # and the detect stage without the guided mask refinement (the network's masks), same frames,
+    # timed interleaved with the refined detector so that both see the same machine load
+    if det_name.startswith("student"):
+        raw = FlowerDetector(args.detector, backend="onnx", threads=args.threads, mask_refine=False)
+        raw.detect(views[0].rgb)
+        t_ref, t_raw = [], []
+        for v in views:
+            t0 = time.perf_counter()
+            det.detect(v.rgb)
+            t1 = time.perf_counter()
+            raw.detect(v.rgb)
+            t_ref.append((t1 - t0) * 1e3)
+            t_raw.append((time.perf_counter() - t1) * 1e3)
+        res["detect_ms_interleaved"] = {"refined": float(np.mean(t_ref)), "raw_masks": float(np.mean(t_raw))}
+        Path(args.out).write_text(json.dumps(res, indent=2))
+        print(f"detect with / without the mask refinement (interleaved, same frames): {np.mean(t_ref):.1f} / "
+              f"{np.mean(t_raw):.1f} ms ({np.mean(t_ref) / max(np.mean(t_raw), 1e-9):.2f}×)")
 
 
 if __name__ == "__main__":
