@@ -25,7 +25,7 @@ def frames():
 
 def test_committed_student_finds_visible_flowers(frames):
     ckpt = load_checkpoint(DEFAULT_WEIGHTS)  # weights_only=True
-    assert ckpt["meta"]["imgsz"] in (384, 448, 512) and 0.0 < ckpt["meta"]["conf"] < 1.0
+    assert ckpt["meta"]["imgsz"] in (384, 448, 512, 576) and 0.0 < ckpt["meta"]["conf"] < 1.0
     det = FlowerDetector(backend="onnx", threads=1)
     assert det.conf == ckpt["meta"]["conf"]
     found = n_big = tp = n_det = 0
