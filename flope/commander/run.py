@@ -259,11 +259,9 @@ def plan_pollination(arm: Arm, position: np.ndarray, facing: np.ndarray, standof
     ``visibility``: view direction -> expected visible share (:func:`order_by_visibility`).
     ``fallback_tilts_deg``: when none of the directions is feasible, these tilts at
     ``fallback_azimuths`` azimuths are tried too (a flower at the edge of the arm's reach)."""
-    dirs = approach_directions(facing, tilts_deg, blocked, blocked_cone_deg)
-    if visibility is not None:
-        dirs = order_by_visibility(dirs, visibility, min_visible)
-    tried = list(dirs)
-    for stage in range(2):
+    def first_feasible(dirs):
+        if visibility is not None:
+            dirs = order_by_visibility(dirs, visibility, min_visible)
         for d in dirs:
             q_c = arm.solve_tip(position, d, max_candidates=1)
             if q_c is None:
@@ -271,13 +269,15 @@ def plan_pollination(arm: Arm, position: np.ndarray, facing: np.ndarray, standof
             q_s = arm.solve_tip(position - standoff_m * d, d, q0=q_c, max_candidates=1, keep_twist=True)
             if q_s is not None:
                 return d, q_s
-        if stage or not len(fallback_tilts_deg):
-            break
-        dirs = [d for d in approach_directions(facing, fallback_tilts_deg, blocked, blocked_cone_deg, fallback_azimuths)
-                if all(float(np.dot(d, t)) < 1.0 - 1e-9 for t in tried)]
-        if visibility is not None:
-            dirs = order_by_visibility(dirs, visibility, min_visible)
-    return None
+        return None
+
+    dirs = approach_directions(facing, tilts_deg, blocked, blocked_cone_deg)
+    got = first_feasible(dirs)
+    if got is None and len(fallback_tilts_deg):
+        got = first_feasible([d for d in approach_directions(facing, fallback_tilts_deg, blocked, blocked_cone_deg,
+                                                             fallback_azimuths)
+                              if all(float(np.dot(d, t)) < 1.0 - 1e-9 for t in dirs)])   # not tried already
+    return got
 
 
 class Commander:
@@ -613,11 +613,7 @@ class Commander:
         if plan is None:
             return False
         d, q_s = plan
-        tip = c.arm.fk_tip()
-        q_b = c.arm.solve_tip(tip[:3, 3] - self.cfg.standoff_m * tip[:3, 2], tip[:3, 2], q0=c.arm.q,
-                              max_candidates=1, keep_twist=True)
-        if q_b is not None:
-            self._move(c, q_b, target=c.target)
+        self._back_out(c)
         self.events.append({"t": c.clock, "arm": c.arm.name, "event": "approach replanned on the refined facing",
                             "track": c.target, "turn_deg": round(float(np.degrees(facing_angle(d, c.approach_dir))), 1)})
         c.replans += 1
@@ -825,12 +821,16 @@ class Commander:
         c.clock += c.arm.timing.rub_s
         c.sm.on("rubbed", c.clock)
 
-    def _step_retreat(self, c: _ArmCtx) -> None:
+    def _back_out(self, c: _ArmCtx) -> None:
+        """Move the tip ``standoff_m`` back along its own axis (when reachable)."""
         tip = c.arm.fk_tip()
         back = tip[:3, 3] - self.cfg.standoff_m * tip[:3, 2]
         q = c.arm.solve_tip(back, tip[:3, 2], q0=c.arm.q, max_candidates=1, keep_twist=True)
         if q is not None:
             self._move(c, q, target=c.target)
+
+    def _step_retreat(self, c: _ArmCtx) -> None:
+        self._back_out(c)
         self._release(c)
         c.sm.on("retreated", c.clock)
 

@@ -35,7 +35,7 @@ import numpy as np
 from ..errors import FlopeError, FormatError
 from ._util import flope_cache_dir, pick_device
 from .centers import DEFAULT_CENTER_METHOD, mask_center
-from .mask_refine import GuidedRefineConfig, refine_mask_window
+from .mask_refine import GuidedRefineConfig, box_pixel_bounds, refine_mask_window
 from .types import Detections
 
 CHECKPOINT_FORMAT = "flope.detector/1"
@@ -368,23 +368,18 @@ class FlowerDetector:
         inside their boxes (as the network's), centres retaken from them; a mask the filter
         empties keeps its network mask. Boxes and scores are the network's. ``copy`` False:
         ``det``'s mask array is refined in place (``detect`` owns it)."""
-        masks = det.masks
+        masks = det.masks.copy() if copy else det.masks
         centers = det.centers.copy()
-        copied = not copy
         h, w = det.image_size
         for i in range(len(masks)):
-            x1, y1, x2, y2 = det.boxes[i]
-            u0, v0 = max(int(np.floor(x1)), 0), max(int(np.floor(y1)), 0)
-            u1, v1 = min(int(np.ceil(x2)), w), min(int(np.ceil(y2)), h)
-            got = refine_mask_window(rgb, det.masks[i], det.boxes[i], self.refine_config)
+            u0, v0, u1, v1 = box_pixel_bounds(det.boxes[i], h, w)
+            got = refine_mask_window(rgb, masks[i], det.boxes[i], self.refine_config)
             if got is None or u1 <= u0 or v1 <= v0:
                 continue
             (x0, y0), win = got
             inside = win[v0 - y0:v1 - y0, u0 - x0:u1 - x0]   # the window contains the box
             if not inside.any():
                 continue
-            if not copied:
-                masks, copied = masks.copy(), True
             masks[i, v0:v1, u0:u1] = inside
             c = mask_center(inside, self.center_method)
             centers[i] = (c[0] + u0, c[1] + v0)

@@ -123,6 +123,14 @@ def guided_filter_rgb_reference(guide: np.ndarray, src: np.ndarray, radius: int,
     return q
 
 
+def box_pixel_bounds(box_xyxy, height: int, width: int) -> tuple[int, int, int, int]:
+    """``(u0, v0, u1, v1)``: the pixel rows ``v0:v1`` and columns ``u0:u1`` a pixel-edge box
+    ``x1, y1, x2, y2`` touches, clipped to the image."""
+    x1, y1, x2, y2 = [float(v) for v in box_xyxy]
+    return (int(max(np.floor(x1), 0)), int(max(np.floor(y1), 0)),
+            int(min(np.ceil(x2), width)), int(min(np.ceil(y2), height)))
+
+
 def refine_mask_window(rgb: np.ndarray, mask: np.ndarray, box_xyxy=None,
                        config: GuidedRefineConfig | None = None) -> tuple[tuple[int, int], np.ndarray] | None:
     """The refined mask in the window it was computed in: ``((x0, y0), window)``, the window a
@@ -136,9 +144,7 @@ def refine_mask_window(rgb: np.ndarray, mask: np.ndarray, box_xyxy=None,
         if len(ys) == 0:
             return None
         box_xyxy = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
-    x1, y1, x2, y2 = [float(v) for v in box_xyxy]
-    u0, v0 = int(max(np.floor(x1), 0)), int(max(np.floor(y1), 0))
-    u1, v1 = int(min(np.ceil(x2), W)), int(min(np.ceil(y2), H))
+    u0, v0, u1, v1 = box_pixel_bounds(box_xyxy, H, W)
     area = int(np.count_nonzero(mask[v0:v1, u0:u1])) if (u1 > u0 and v1 > v0) else 0
     if area == 0:
         return None
