@@ -7,6 +7,14 @@ oblique ones, by distance. Run twice in the same process: with the default estim
 configuration and with the pistil offset switched off (``origin_offset_m = 0``), the baseline.
 These figures set ``EstimatorConfig.sigma_depth_bias_m`` / ``sigma_depth_bias_oblique_m``.
 
+A second table splits every depth-valid flower (unhidden or not) by the signed cosine between
+its TRUE facing and the flower -> camera direction (1: straight on from the front, -1: from
+straight behind) and gives the mean error along the view ray (negative: the point falls
+short, toward the camera): the range bias the map corrects once it knows which side a view
+came from (``EstimatorConfig.range_bias``, :class:`flope.refine.measurement.RangeBiasModel`).
+It prints the knots that model takes, and the error with and without the correction (the
+true side; the map uses its track's voted facing).
+
     .venv/bin/python benchmarks/bench_depth_view_angle.py data/val_default2 --views 60
 """
 
@@ -48,6 +56,53 @@ def errors(ds: BopDataset, n: int, config: EstimatorConfig) -> np.ndarray:
     return np.array(rows, float).reshape(-1, 5)
 
 
+COS_BINS = ((-1.0, -0.7), (-0.7, -0.4), (-0.4, -0.1), (-0.1, 0.2), (0.2, 0.5), (0.5, 0.8), (0.8, 1.0001))
+
+
+def side_errors(ds: BopDataset, n: int, config: EstimatorConfig) -> np.ndarray:
+    """Rows (signed cos of the TRUE facing to the flower->camera direction, error along the
+    view ray (m, negative = short of the flower), |error| (m), estimated facing on the true
+    side (1/0)) for every depth-valid flower of the first ``n`` views."""
+    est = Estimator.default(config=config)
+    rows = []
+    for i in range(min(n, len(ds))):
+        v = ds[i]
+        det = ExactTeacher().label(v)
+        res = est.estimate(v.rgb, v.depth_m, v.K, np.eye(4), detections=det)
+        for m in res.measurements:
+            if not m.depth_valid:
+                continue
+            g = min(v.gts, key=lambda g: float(np.hypot(*(np.asarray(g.center_px) - m.center_px_detector))))
+            t = np.asarray(g.t_camera_flower_m, float).ravel()
+            ray = t / np.linalg.norm(t)
+            z_true = np.asarray(g.R_camera_flower)[:, 2]
+            e = m.x_camera_m - t
+            rows.append((float(-ray @ z_true), float(e @ ray), float(np.linalg.norm(e)),
+                         float(np.asarray(m.R_camera_flower)[:, 2] @ z_true > 0)))
+    return np.array(rows, float).reshape(-1, 4)
+
+
+def report_side(a: np.ndarray, model) -> None:
+    print("\nrange bias by view side (every depth-valid flower; cos = TRUE facing . flower->camera)")
+    print("| cos | n | along-ray error mean / sd (mm) | |error| median (mm) | corrected |error| median (mm) | facing on the true side |")
+    print("|---|---|---|---|---|---|")
+    knots, bias = [], []
+    for lo, hi in COS_BINS:
+        s = a[(a[:, 0] >= lo) & (a[:, 0] < hi)]
+        if not len(s):
+            continue
+        corr = np.abs(s[:, 1] + np.array([model(c) for c in s[:, 0]])) if model is not None else None
+        # |error| after moving the point along the ray by the model's bias (lateral part unchanged)
+        lat = np.sqrt(np.maximum(s[:, 2] ** 2 - s[:, 1] ** 2, 0.0))
+        fixed = np.hypot(lat, corr) if corr is not None else s[:, 2]
+        print(f"| {lo:+.1f} to {min(hi, 1.0):+.1f} | {len(s)} | {s[:, 1].mean() * 1e3:+.2f} / {s[:, 1].std() * 1e3:.2f} | "
+              f"{np.median(s[:, 2]) * 1e3:.2f} | {np.median(fixed) * 1e3:.2f} | {s[:, 3].mean() * 100:.0f} % |")
+        knots.append(round(float(np.median(s[:, 0])), 2))
+        bias.append(round(float(-np.median(s[:, 1])), 4))
+    print(f"knots (median cos per bin): {tuple(knots)}")
+    print(f"bias_m (median shortfall per bin): {tuple(bias)}")
+
+
 def report(a: np.ndarray, label: str) -> None:
     print(f"\n{label}")
     print("| view | z (m) | n | lateral rms (mm) | z error mean / rms (mm) | |error| median (mm) |")
@@ -74,6 +129,16 @@ def main() -> None:
     for a, name in ((base, "baseline"), (new, "default")):
         print(f"{name}: |error| median {np.median(a[:, 3]) * 1e3:.2f} mm over {len(a)} flowers")
     print(f"ratio default / baseline (median |error|): {np.median(new[:, 3]) / np.median(base[:, 3]):.3f}")
+    cfg = EstimatorConfig()
+    side = side_errors(ds, args.views, cfg)
+    report_side(side, cfg.range_bias)
+    back = side[side[:, 0] < 0.2]
+    if len(back) and cfg.range_bias is not None:
+        shift = np.array([cfg.range_bias(c) for c in back[:, 0]])
+        lat = np.sqrt(np.maximum(back[:, 2] ** 2 - back[:, 1] ** 2, 0.0))
+        after = np.hypot(lat, back[:, 1] + shift)
+        print(f"views from behind or edge-on (cos < 0.2, {len(back)}): |error| mean {back[:, 2].mean() * 1e3:.2f} mm "
+              f"uncorrected, {after.mean() * 1e3:.2f} mm corrected on the true side; ratio {after.mean() / back[:, 2].mean():.3f}")
 
 
 if __name__ == "__main__":

@@ -155,3 +155,31 @@ def test_table1_cli_on_two_rendered_views(tmp_path):
     assert t["n_views"] == 2 and t["model_mb"] < 50
     assert "3D translation error" in r.output and "paper: student" in r.output
     assert (tmp_path / "t1" / "hist_rotation.png").exists() and (tmp_path / "t1" / "table1.md").exists()
+
+
+def test_a_half_hidden_flower_is_trusted_less_across_the_ray():
+    """Half a flower disc visible (a leaf 5 cm nearer hides the rest): the estimator says so
+    (visible_fraction ~0.5 against ~1 for the whole disc) and widens the position covariance
+    across the view ray by partial_sigma_m at that share; along the ray nothing changes."""
+    rgb, depth, K, det = _scene()
+    cfg = EstimatorConfig(center_source="detector", orientation="net", center_rim=False, origin_offset_m=0.0)
+    whole = Estimator(StubOrienter(), detector=lambda im: det, config=cfg)(rgb, depth, K, np.eye(4)).measurements[0]
+    yy, xx = np.mgrid[:rgb.shape[0], :rgb.shape[1]]
+    leaf = (xx < 100) & (np.abs(yy - 80) < 20) & (np.abs(xx - 100) < 20)
+    depth_h, masks = depth.copy(), det.masks.copy()
+    depth_h[leaf] = 0.25
+    masks[0] &= ~leaf
+    det_h = Detections(det.boxes, det.scores, np.array([[107.0, 80.0], [230.0, 150.0]]), masks, det.image_size)
+    half = Estimator(StubOrienter(), detector=lambda im: det_h, config=cfg)(rgb, depth_h, K, np.eye(4)).measurements[0]
+    assert whole.visible_fraction == pytest.approx(1.0, abs=0.1)
+    assert half.visible_fraction == pytest.approx(0.5, abs=0.08)
+    ray = half.x_camera_m / np.linalg.norm(half.x_camera_m)
+    P = np.eye(3) - np.outer(ray, ray)
+    s_occ = float(np.interp(half.visible_fraction, cfg.partial_sigma_vis_knots, cfg.partial_sigma_m))
+    assert s_occ > 0.001
+    off = Estimator(StubOrienter(), detector=lambda im: det_h,
+                    config=EstimatorConfig(center_source="detector", orientation="net", center_rim=False, origin_offset_m=0.0,
+                                           partial_sigma_m=())).estimate(rgb, depth_h, K, np.eye(4)).measurements[0]
+    np.testing.assert_allclose(half.position_cov_camera - off.position_cov_camera, s_occ ** 2 * P, atol=1e-12)
+    assert ray @ half.position_cov_camera @ ray == pytest.approx(ray @ off.position_cov_camera @ ray, rel=1e-9)
+    assert np.trace(P @ whole.position_cov_camera) < 0.5 * np.trace(P @ half.position_cov_camera)

@@ -240,3 +240,56 @@ def test_a_disturbed_track_follows_its_flower_to_where_it_was_pushed(rng):
     assert n_active == 1 and np.linalg.norm(tr.position_world - p1) < 0.002
     tr, n_active = out[False]
     assert np.linalg.norm(tr.position_world - p1) > 0.006   # the old track stayed put
+
+
+def test_range_bias_model_interpolates_and_moves_points_away_from_the_camera():
+    from flope.refine import RangeBiasModel
+
+    rb = RangeBiasModel((-0.5, 0.0, 0.5), (0.008, 0.008, 0.0))
+    assert rb(-1.0) == rb(-0.5) == 0.008 and rb(1.0) == 0.0 and rb(0.25) == pytest.approx(0.004)
+    x, facing = np.array([0.0, 0.0, 0.5]), np.array([0.0, 0.0, 1.0])     # faces away from a camera at 0
+    moved = rb.corrected(x, facing, np.zeros(3))                          # seen from straight behind
+    assert np.allclose(moved, [0.0, 0.0, 0.508])                          # 8 mm farther from the camera
+    assert np.allclose(rb.corrected(x, -facing, np.zeros(3)), x)          # from the front: as measured
+    with pytest.raises(ValueError, match="cos_knots"):
+        RangeBiasModel((0.5, 0.0), (0.0, 0.0))
+
+
+def test_back_views_of_a_flower_are_corrected_by_the_tracks_side(rng):
+    """Views from behind read the petals' backs, 8 mm short of the flower toward the camera
+    (as the estimator's RangeBiasModel states). Mixed front and back views, a tenth of them
+    with the facing reversed: the map corrects each by its track's voted side and stays on
+    the flower; without the correction it is pulled millimetres toward the back cameras; a
+    measurement that states no bias (the oracle source) is fused as measured."""
+    from flope.geometry.camera import PinholeCamera
+    from flope.geometry.rotations import frame_from_z
+    from flope.refine import RangeBiasModel
+
+    rb = RangeBiasModel((-0.85, -0.53, -0.27, 0.05, 0.33), (0.0045, 0.0077, 0.0082, 0.0080, 0.0))
+    cam = PinholeCamera(640, 360, 400.0, 400.0, 320.0, 180.0)
+    true, facing = np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0])
+
+    def look_at(eye):
+        z = (true - eye) / np.linalg.norm(true - eye)
+        x = np.cross(z, [0.0, 0.0, 1.0]); x /= np.linalg.norm(x)
+        T = np.eye(4); T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1); T[:3, 3] = eye
+        return T
+
+    def run(correct: bool, state_bias: bool = True):
+        fmap = FlowerMap(MapConfig(range_bias_correction=correct))
+        for k in range(60):
+            az = np.radians(rng.uniform(-60, 60) + (0.0 if k % 2 else 150.0))   # front, then behind
+            eye = 0.3 * np.array([np.cos(az), np.sin(az), 0.2])
+            v = eye / np.linalg.norm(eye)
+            x = true + rb(float(facing @ v)) * v + rng.normal(0, 0.001, 3)      # short toward the camera
+            n = facing if rng.random() > 0.1 else -facing
+            m = Measurement(x, frame_from_z(n), np.eye(3) * 0.003 ** 2, np.radians(5.0), True, 0.9,
+                            np.zeros(2), camera_position_world=eye, range_bias=rb if state_bias else None)
+            fmap.update([m], float(k), cam, look_at(eye))
+        (tr,) = fmap.confirmed()
+        return float(np.linalg.norm(tr.position_world - true))
+
+    on, off = run(True), run(False)
+    print(f"corrected {on * 1e3:.2f} mm, as measured {off * 1e3:.2f} mm")
+    assert on < 0.0012 and off > 0.002 and off > 2.0 * on
+    assert run(True, state_bias=False) > 0.002      # nothing stated: nothing corrected

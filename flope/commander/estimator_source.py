@@ -94,7 +94,8 @@ class EstimatorSource:
                                    rot_sigma_rad=float(np.deg2rad(m.rot_sigma_deg)), depth_valid=bool(m.depth_valid),
                                    score=float(m.score), center_px=np.asarray(m.center_px, float),
                                    camera_position_world=cam_pos, area_px=float(area),
-                                   facing_from_depth=m.orientation_source != "net", sim_truth_id=truth_id))
+                                   facing_from_depth=m.orientation_source != "net",
+                                   range_bias=self.estimator.config.range_bias, sim_truth_id=truth_id))
         return out
 
     def __call__(self, rgb, depth, K, world_from_camera) -> list[Measurement]:

@@ -32,7 +32,10 @@ Per detected flower (one :class:`FlowerMeasurement` each):
 Uncertainty (for the filter): ``position_cov_camera`` propagates a pixel error of the centre
 (``sigma_center_px``) and a depth error ``sqrt(σ_D405(z)² + σ_b²)``, σ_b = ``sigma_depth_bias_m`` +
 ``sigma_depth_bias_oblique_m`` · (1 − |cos θ|) for a view ray at θ from the facing (σ_D405 from
-:class:`flope.views.DepthSensorConfig`); size-based positions get ``size_rel_sigma`` × z in depth.
+:class:`flope.views.DepthSensorConfig`); a partly hidden flower adds ``partial_sigma_m`` across the
+ray (by its visible share); size-based positions get ``size_rel_sigma`` × z in depth. The range
+bias of views from behind (``range_bias``) is stated, not applied: the map corrects it on its
+track's side.
 ``rot_sigma_deg``: a per-flower facing-direction error scale, the model's calibrated median
 validation error (from its JSON), scaled up for small masks (fewer pixels, less detail).
 """
@@ -51,6 +54,7 @@ from ..pose.crops import crop_point_to_image, extract_crops
 from ..pose.infer import DEFAULT_MODEL, Orienter
 from ..pose.uplift import (DepthConfig, camera_to_world, fit_petal_plane, fit_rim_circle, mask_depth, pixel_rays,
                            point_covariance, uplift)
+from ..refine.measurement import RangeBiasModel
 from ..views.depth_sensor import DepthSensorConfig
 
 
@@ -98,6 +102,9 @@ class FlowerMeasurement:
     R_camera_flower_net: np.ndarray | None = None  # PoseNet's own estimate (before the depth refinement)
     orientation_source: str = "net"                 # "net" or "depth+net" (petal-plane normal, sign from PoseNet)
     center_source: str = "detector"                 # "detector", "net" or "rim" (amodal outline circle)
+    # share of a flower disc of EstimatorConfig.flower_radius_m the mask covers at this depth and
+    # view angle (mask pixels over π (f r / z)² max(|cos θ|, 0.2)); NaN without a depth
+    visible_fraction: float = float("nan")
 
     @property
     def facing_camera(self) -> np.ndarray:
@@ -167,6 +174,26 @@ class EstimatorConfig:
     center_rim: bool = True
     rim_min_span_deg: float = 120.0
     rim_min_tips: int = 4
+    # range bias by view side (flope.refine.measurement.RangeBiasModel): how far the depth-valid
+    # point falls short of the pistil top, toward the camera, against cos = facing · (flower ->
+    # camera). Not applied here (the single shot's facing can be reversed); handed with each
+    # measurement to the map, which corrects it on its track's voted side. Training plant
+    # validation render (benchmarks/bench_depth_view_angle.py data/val_default2 --views 60, all
+    # 452 depth-valid flowers; median shortfall per cos bin, bin medians as knots): from behind
+    # 4.5 mm (cos -0.85), 7.7 (-0.53), 8.2 (-0.27), edge-on 8.0 (0.05); from the front 0.6 mm
+    # (0.33), -0.5 (0.66), 0.2 (0.93), taken as 0 (the pistil offset above is the front's). None: no correction
+    range_bias: RangeBiasModel | None = field(default_factory=lambda: RangeBiasModel(
+        (-0.85, -0.53, -0.27, 0.05, 0.33), (0.0045, 0.0077, 0.0082, 0.0080, 0.0)))
+    # a leaf that hides part of the flower moves its centre estimate toward the visible part
+    # (the rim fit helps but cannot see tips that are hidden): the position covariance gets
+    # this extra 1-sigma across the view ray, piecewise linear in the estimated visible share
+    # (FlowerMeasurement.visible_fraction), 0 from the last knot on. Training plant validation
+    # render (60 views, exact masks, depth-valid flowers; lateral rms by visible share, the
+    # ~1 mm of well-visible flowers removed in quadrature): 0.07 -> 6.1 mm, 0.22 -> 5.1,
+    # 0.37 -> 2.4, 0.52 -> 1.1, >= 0.7 -> 0. Without it the servo's close partial views
+    # (sub-mm pixel sigma at 6 cm) pulled a blind finish's aim mm off. () : none
+    partial_sigma_vis_knots: tuple = (0.07, 0.22, 0.37, 0.52, 0.7)
+    partial_sigma_m: tuple = (0.0061, 0.0051, 0.0024, 0.0011, 0.0)
 
 
 class Estimator:
@@ -285,13 +312,21 @@ class Estimator:
                 if cfg.origin_offset_m and cos_view >= np.cos(np.radians(cfg.origin_offset_max_deg)):
                     x_cam = x_cam + cfg.origin_offset_m * R_c[:, 2]
             cov = point_covariance(use[i], z, K, sigma_px, sig_z) if np.isfinite(z) else np.full((3, 3), np.inf)
+            vis = float("nan")
+            if valid and np.isfinite(z) and z > 0:
+                disc = np.pi * (0.5 * (K[0, 0] + K[1, 1]) * cfg.flower_radius_m / z) ** 2 * max(abs(cos_view), 0.2)
+                vis = npx / disc
+                if len(cfg.partial_sigma_m):
+                    s_occ = float(np.interp(vis, cfg.partial_sigma_vis_knots, cfg.partial_sigma_m))
+                    if s_occ > 0:
+                        cov = cov + s_occ ** 2 * (np.eye(3) - np.outer(ray, ray))
             R_w = T[:3, :3] @ R_c
             out.append(FlowerMeasurement(
                 box_xyxy=boxes[i], score=float(scores[i]), center_px=use[i], center_px_detector=centers_det[i],
                 mask=masks[i], R_camera_flower=R_c, x_camera_m=x_cam, R_world_flower=R_w,
                 x_world_m=camera_to_world(T, x_cam), depth_valid=valid, depth_m=float(z), depth_source=src,
                 position_cov_camera=cov, position_cov_world=T[:3, :3] @ cov @ T[:3, :3].T, rot_sigma_deg=rot_sigma,
-                R_camera_flower_net=R_cam[i], orientation_source=o_src, center_source=c_src))
+                R_camera_flower_net=R_cam[i], orientation_source=o_src, center_source=c_src, visible_fraction=vis))
         t4 = time.perf_counter()
         t["uplift"] = (t4 - t3) * 1e3
         t["total"] = (t4 - t0) * 1e3

@@ -15,10 +15,10 @@ side (``MapConfig.rotation_sign_vote``); "r9-raw" is the paper's literal filter.
 from .filters import (DEFAULT_ROTATION_FILTER, ROTATION_FILTERS, PositionKF, R9RotationFilter,
                       SphereFacingFilter, align_twist, make_rotation_filter)
 from .map import CONFIRMED, DROPPED, TENTATIVE, FlowerMap, FlowerTrack, MapConfig
-from .measurement import Estimator, Measurement, MeasurementLike
+from .measurement import Estimator, Measurement, MeasurementLike, RangeBiasModel
 from .simulated import OracleNoiseConfig, OracleNoisyEstimator
 
 __all__ = ["DEFAULT_ROTATION_FILTER", "ROTATION_FILTERS", "PositionKF", "R9RotationFilter", "SphereFacingFilter",
            "align_twist", "make_rotation_filter", "FlowerMap", "FlowerTrack", "MapConfig", "TENTATIVE",
            "CONFIRMED", "DROPPED", "Estimator", "Measurement", "MeasurementLike", "OracleNoiseConfig",
-           "OracleNoisyEstimator"]
+           "OracleNoisyEstimator", "RangeBiasModel"]

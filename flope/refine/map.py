@@ -83,6 +83,13 @@ class MapConfig:
     # main estimate pulled toward its visible part; 0 disables
     clean_min_visible_fraction: float = 0.6
     flower_radius_m: float = 0.0149
+    # correct each depth-valid point by its estimator's range bias (the measurement's
+    # ``range_bias``, :class:`~flope.refine.measurement.RangeBiasModel`) on the view side the
+    # track's voted facing gives (a new track: the measurement's own facing). From behind the
+    # depth reads the petals' backs, ~8 mm short of the pistil top (training plant validation
+    # render, benchmarks/bench_depth_view_angle.py); uncorrected, the back views an arm takes
+    # of its neighbours' flowers pulled their tracks mm off at a 1 mm sigma. False: as measured
+    range_bias_correction: bool = True
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -212,8 +219,20 @@ class FlowerMap:
         return [t for t in self.confirmed() if not t.pollinated and t.ready(self.config)]
 
     # ------------------------------------------------------------------ update
-    def _new_track(self, m: MeasurementLike, t: float, view_dir: np.ndarray | None) -> FlowerTrack:
-        tr = FlowerTrack(self.next_id, PositionKF.from_measurement(m.position_world, self._meas_cov(m),
+    def _position(self, m: MeasurementLike, facing: np.ndarray, cam_pos: np.ndarray | None) -> np.ndarray:
+        """The measurement's point (world), corrected for its estimator's range bias on the view
+        side ``facing`` gives (``MapConfig.range_bias_correction``); as measured when the
+        measurement states no bias or the camera position is unknown."""
+        z = np.asarray(m.position_world, float)
+        rb = getattr(m, "range_bias", None)
+        if rb is None or cam_pos is None or not self.config.range_bias_correction:
+            return z
+        return rb.corrected(z, facing, cam_pos)
+
+    def _new_track(self, m: MeasurementLike, t: float, view_dir: np.ndarray | None,
+                   position: np.ndarray | None = None) -> FlowerTrack:
+        x0 = np.asarray(m.position_world, float) if position is None else position
+        tr = FlowerTrack(self.next_id, PositionKF.from_measurement(x0, self._meas_cov(m),
                                                                    q_m2_per_s=self.config.position_q_m2_per_s),
                          make_rotation_filter(self.config.rotation_filter, np.asarray(m.R_world_flower, float),
                                               float(m.rot_sigma_rad), sign_vote=self.config.rotation_sign_vote),
@@ -274,8 +293,8 @@ class FlowerMap:
             C = np.full((len(iv), len(active)), 1e9)
             for a, k in enumerate(iv):
                 m = ms[k]
-                z = np.asarray(m.position_world, float)
                 for b, tr in enumerate(active):
+                    z = self._position(m, tr.facing_world, cam_pos)
                     if np.linalg.norm(z - tr.pos.x) > cfg.max_assoc_dist_m:
                         continue
                     d2 = tr.pos.mahalanobis2(z, self._meas_cov(m))
@@ -317,14 +336,16 @@ class FlowerMap:
             tr = assigned.get(k)
             if tr is None:
                 if bool(m.depth_valid):
-                    tr = self._new_track(m, t, view_dir)
-                    self._note_view(tr, m, view_dir, camera, world_from_camera)
+                    x = self._position(m, np.asarray(m.R_world_flower, float)[:, 2], cam_pos)
+                    tr = self._new_track(m, t, view_dir, x)
+                    self._note_view(tr, m, view_dir, camera, world_from_camera, x)
                     pairs.append((idx_of[k], tr.id))
                     used_tracks.add(tr.id)
                 continue
             if bool(m.depth_valid):
-                tr.pos.update(np.asarray(m.position_world, float), self._meas_cov(m))
-                self._note_view(tr, m, view_dir, camera, world_from_camera)
+                x = self._position(m, tr.facing_world, cam_pos)
+                tr.pos.update(x, self._meas_cov(m))
+                self._note_view(tr, m, view_dir, camera, world_from_camera, x)
             tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
             tr.hits += 1
             tr.consecutive_misses = 0
@@ -375,9 +396,11 @@ class FlowerMap:
         f = 0.5 * (camera.fx + camera.fy)
         return area / (np.pi * (f * self.config.flower_radius_m / z) ** 2 * cos)
 
-    def _note_view(self, tr: FlowerTrack, m: MeasurementLike, view_dir, camera, world_from_camera) -> None:
-        """A depth-valid view of ``tr``: its visible share goes to ``seen_from`` (with the view
-        direction) and, when at least ``clean_min_visible_fraction``, the view updates ``clean``."""
+    def _note_view(self, tr: FlowerTrack, m: MeasurementLike, view_dir, camera, world_from_camera,
+                   position: np.ndarray | None = None) -> None:
+        """A depth-valid view of ``tr`` (its point: ``position``, the measurement's when None):
+        its visible share goes to ``seen_from`` (with the view direction) and, when at least
+        ``clean_min_visible_fraction``, the view updates ``clean``."""
         vis = self.visible_fraction(m, tr.facing_world, camera, world_from_camera)
         if view_dir is not None and np.isfinite(vis):
             tr.seen_from.append([*map(float, view_dir), float(vis)])
@@ -385,7 +408,8 @@ class FlowerMap:
         thr = self.config.clean_min_visible_fraction
         if thr <= 0 or not (vis >= thr):
             return
-        z, R = np.asarray(m.position_world, float), self._meas_cov(m)
+        z = np.asarray(m.position_world if position is None else position, float)
+        R = self._meas_cov(m)
         if tr.clean is None:
             tr.clean = PositionKF.from_measurement(z, R, q_m2_per_s=self.config.position_q_m2_per_s)
         else:

@@ -38,6 +38,46 @@ class Estimator(Protocol):
                  world_from_camera: np.ndarray) -> Sequence[MeasurementLike]: ...
 
 
+@dataclass(frozen=True)
+class RangeBiasModel:
+    """How far an estimator's depth-valid point falls short of the flower centre, toward the
+    camera along the view ray (metres; negative: beyond it), as a function of
+    ``c = facing · (flower -> camera)`` — 1 seen straight on from the front, 0 edge-on, -1
+    from straight behind. Piecewise linear through ``(cos_knots, bias_m)``, constant beyond
+    the end knots.
+
+    From behind, the depth image reads the backs of the petals and sepals, millimetres in
+    front of the pistil top the flower's pose names; the estimator cannot always tell which
+    side it saw (the facing's sign), the map can (its track's voted facing), so the estimator
+    states the bias and :class:`~flope.refine.map.FlowerMap` corrects for it:
+    ``x_corrected = x − bias(c) · (flower -> camera)``.
+    """
+
+    cos_knots: tuple[float, ...]
+    bias_m: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.cos_knots, float)
+        if len(k) != len(self.bias_m) or len(k) < 1 or np.any(np.diff(k) <= 0) or np.any(np.abs(k) > 1):
+            raise ValueError(f"RangeBiasModel: cos_knots must be increasing in [-1, 1] with one bias_m each, "
+                             f"got cos_knots={self.cos_knots}, bias_m={self.bias_m}")
+
+    def __call__(self, cos_view: float) -> float:
+        return float(np.interp(float(cos_view), self.cos_knots, self.bias_m))
+
+    def corrected(self, position_world: np.ndarray, facing_world: np.ndarray,
+                  camera_position_world: np.ndarray) -> np.ndarray:
+        """``position_world`` (3,) moved away from the camera by the bias of the view side that
+        ``facing_world`` (unit) gives; unchanged when the camera is at the point."""
+        x = np.asarray(position_world, float)
+        v = np.asarray(camera_position_world, float) - x
+        n = float(np.linalg.norm(v))
+        if n < 1e-9:
+            return x.copy()
+        v /= n
+        return x - self(float(np.asarray(facing_world, float) @ v)) * v
+
+
 @dataclass
 class Measurement:
     """The concrete measurement type used by the simulation source and the tests.
@@ -59,6 +99,8 @@ class Measurement:
     # the facing's sign and axis came from the depth image (the petal plane), not from the
     # appearance network alone; None: unknown (trusted like a depth-derived one)
     facing_from_depth: bool | None = None
+    # the estimator's range bias by view side (applied by the map, which knows the side); None: none
+    range_bias: RangeBiasModel | None = None
     sim_truth_id: int = -1
 
     @property
