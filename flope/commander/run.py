@@ -87,10 +87,12 @@ class CommanderConfig:
     blind_max_facing_disagreement_deg: float = 30.0
     # ... checked only when the close view shows at least this share of the flower (the
     # facing of a sliver is noise: UR5 runs, a flower given up after three such refusals with
-    # its track 1.3° off and the slivers' 37-69°). UR5 NBV, 10 runs each: 0.15 gave 96.3 %
-    # attempts / 93.7 % success, 0 (always checked) 94.2 / 96.3: fewer blind finishes on
-    # slivers, fewer misses; 0 is the default
-    blind_facing_min_visible: float = 0.0
+    # its track 1.3° off and the slivers' 37-69°; "close view's facing disagrees" was the most
+    # common failed try, 51 of 138 in 20 runs). Before the map corrected views from behind and
+    # trusted partial views less (10 runs each): 0.15 gave 96.3 % attempts / 93.7 % success,
+    # 0 (always checked) 94.2 / 96.3 — blind finishes on slivers missed. With those (UR5 NBV,
+    # seeds 0-19): 0.15 96.3 / 97.4 %, 0 93.9 / 97.0 %
+    blind_facing_min_visible: float = 0.15
     # ... the close view's (partial) estimate within this of the map's is fused into the aim
     # (blind_aim); a larger gap is a sliver that may not be the target (blind_far_view)
     blind_max_disagreement_m: float = 0.008
