@@ -35,24 +35,29 @@ from flope.estimator import Estimator, EstimatorConfig  # noqa: E402
 BINS = ((0.07, 0.2), (0.2, 0.35), (0.35, 0.5))
 
 
-def errors(ds: BopDataset, n: int, config: EstimatorConfig) -> np.ndarray:
-    """Rows (z, lateral error, z error, |error| in m, view angle in degrees)."""
+def depth_valid_matches(ds: BopDataset, n: int, config: EstimatorConfig):
+    """(measurement, its ground-truth flower) for every depth-valid measurement of the first
+    ``n`` views (exact-teacher masks, the committed PoseNet; matched by 2D centre)."""
     est = Estimator.default(config=config)
-    rows = []
     for i in range(min(n, len(ds))):
         v = ds[i]
-        det = ExactTeacher().label(v)
-        res = est.estimate(v.rgb, v.depth_m, v.K, np.eye(4), detections=det)
+        res = est.estimate(v.rgb, v.depth_m, v.K, np.eye(4), detections=ExactTeacher().label(v))
         for m in res.measurements:
-            if not m.depth_valid:
-                continue
-            g = min(v.gts, key=lambda g: float(np.hypot(*(np.asarray(g.center_px) - m.center_px_detector))))
-            if g.visib_fract < 0.8:
-                continue
-            t = np.asarray(g.t_camera_flower_m, float).ravel()
-            e = m.x_camera_m - t
-            ang = float(np.degrees(np.arccos(np.clip(-np.asarray(g.R_camera_flower)[:, 2] @ (t / np.linalg.norm(t)), -1, 1))))
-            rows.append((m.depth_m, np.linalg.norm(e[:2]), e[2], np.linalg.norm(e), ang))
+            if m.depth_valid:
+                yield m, min(v.gts, key=lambda g: float(np.hypot(*(np.asarray(g.center_px) - m.center_px_detector))))
+
+
+def errors(ds: BopDataset, n: int, config: EstimatorConfig) -> np.ndarray:
+    """Rows (z, lateral error, z error, |error| in m, view angle in degrees) of the unhidden
+    (visib_fract >= 0.8) depth-valid flowers."""
+    rows = []
+    for m, g in depth_valid_matches(ds, n, config):
+        if g.visib_fract < 0.8:
+            continue
+        t = np.asarray(g.t_camera_flower_m, float).ravel()
+        e = m.x_camera_m - t
+        ang = float(np.degrees(np.arccos(np.clip(-np.asarray(g.R_camera_flower)[:, 2] @ (t / np.linalg.norm(t)), -1, 1))))
+        rows.append((m.depth_m, np.linalg.norm(e[:2]), e[2], np.linalg.norm(e), ang))
     return np.array(rows, float).reshape(-1, 5)
 
 
@@ -63,23 +68,25 @@ def side_errors(ds: BopDataset, n: int, config: EstimatorConfig) -> np.ndarray:
     """Rows (signed cos of the TRUE facing to the flower->camera direction, error along the
     view ray (m, negative = short of the flower), |error| (m), estimated facing on the true
     side (1/0)) for every depth-valid flower of the first ``n`` views."""
-    est = Estimator.default(config=config)
     rows = []
-    for i in range(min(n, len(ds))):
-        v = ds[i]
-        det = ExactTeacher().label(v)
-        res = est.estimate(v.rgb, v.depth_m, v.K, np.eye(4), detections=det)
-        for m in res.measurements:
-            if not m.depth_valid:
-                continue
-            g = min(v.gts, key=lambda g: float(np.hypot(*(np.asarray(g.center_px) - m.center_px_detector))))
-            t = np.asarray(g.t_camera_flower_m, float).ravel()
-            ray = t / np.linalg.norm(t)
-            z_true = np.asarray(g.R_camera_flower)[:, 2]
-            e = m.x_camera_m - t
-            rows.append((float(-ray @ z_true), float(e @ ray), float(np.linalg.norm(e)),
-                         float(np.asarray(m.R_camera_flower)[:, 2] @ z_true > 0)))
+    for m, g in depth_valid_matches(ds, n, config):
+        t = np.asarray(g.t_camera_flower_m, float).ravel()
+        ray = t / np.linalg.norm(t)
+        z_true = np.asarray(g.R_camera_flower)[:, 2]
+        e = m.x_camera_m - t
+        rows.append((float(-ray @ z_true), float(e @ ray), float(np.linalg.norm(e)),
+                     float(np.asarray(m.R_camera_flower)[:, 2] @ z_true > 0)))
     return np.array(rows, float).reshape(-1, 4)
+
+
+def corrected_abs_error(rows: np.ndarray, model) -> np.ndarray:
+    """|error| of ``side_errors`` rows once each point is moved along its ray by ``model``'s
+    bias at the true cos (the lateral part unchanged); as measured when ``model`` is None."""
+    if model is None:
+        return rows[:, 2]
+    shift = np.array([model(c) for c in rows[:, 0]])
+    lateral = np.sqrt(np.maximum(rows[:, 2] ** 2 - rows[:, 1] ** 2, 0.0))
+    return np.hypot(lateral, rows[:, 1] + shift)
 
 
 def report_side(a: np.ndarray, model) -> None:
@@ -91,10 +98,7 @@ def report_side(a: np.ndarray, model) -> None:
         s = a[(a[:, 0] >= lo) & (a[:, 0] < hi)]
         if not len(s):
             continue
-        corr = np.abs(s[:, 1] + np.array([model(c) for c in s[:, 0]])) if model is not None else None
-        # |error| after moving the point along the ray by the model's bias (lateral part unchanged)
-        lat = np.sqrt(np.maximum(s[:, 2] ** 2 - s[:, 1] ** 2, 0.0))
-        fixed = np.hypot(lat, corr) if corr is not None else s[:, 2]
+        fixed = corrected_abs_error(s, model)
         print(f"| {lo:+.1f} to {min(hi, 1.0):+.1f} | {len(s)} | {s[:, 1].mean() * 1e3:+.2f} / {s[:, 1].std() * 1e3:.2f} | "
               f"{np.median(s[:, 2]) * 1e3:.2f} | {np.median(fixed) * 1e3:.2f} | {s[:, 3].mean() * 100:.0f} % |")
         knots.append(round(float(np.median(s[:, 0])), 2))
@@ -134,9 +138,7 @@ def main() -> None:
     report_side(side, cfg.range_bias)
     back = side[side[:, 0] < 0.2]
     if len(back) and cfg.range_bias is not None:
-        shift = np.array([cfg.range_bias(c) for c in back[:, 0]])
-        lat = np.sqrt(np.maximum(back[:, 2] ** 2 - back[:, 1] ** 2, 0.0))
-        after = np.hypot(lat, back[:, 1] + shift)
+        after = corrected_abs_error(back, cfg.range_bias)
         print(f"views from behind or edge-on (cos < 0.2, {len(back)}): |error| mean {back[:, 2].mean() * 1e3:.2f} mm "
               f"uncorrected, {after.mean() * 1e3:.2f} mm corrected on the true side; ratio {after.mean() / back[:, 2].mean():.3f}")
 

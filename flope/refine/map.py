@@ -230,9 +230,9 @@ class FlowerMap:
         return rb.corrected(z, facing, cam_pos)
 
     def _new_track(self, m: MeasurementLike, t: float, view_dir: np.ndarray | None,
-                   position: np.ndarray | None = None) -> FlowerTrack:
-        x0 = np.asarray(m.position_world, float) if position is None else position
-        tr = FlowerTrack(self.next_id, PositionKF.from_measurement(x0, self._meas_cov(m),
+                   position: np.ndarray) -> FlowerTrack:
+        """A track born from ``m``, at ``position`` (its point, range bias corrected: :meth:`_position`)."""
+        tr = FlowerTrack(self.next_id, PositionKF.from_measurement(position, self._meas_cov(m),
                                                                    q_m2_per_s=self.config.position_q_m2_per_s),
                          make_rotation_filter(self.config.rotation_filter, np.asarray(m.R_world_flower, float),
                                               float(m.rot_sigma_rad), sign_vote=self.config.rotation_sign_vote),
@@ -397,8 +397,8 @@ class FlowerMap:
         return area / (np.pi * (f * self.config.flower_radius_m / z) ** 2 * cos)
 
     def _note_view(self, tr: FlowerTrack, m: MeasurementLike, view_dir, camera, world_from_camera,
-                   position: np.ndarray | None = None) -> None:
-        """A depth-valid view of ``tr`` (its point: ``position``, the measurement's when None):
+                   position: np.ndarray) -> None:
+        """A depth-valid view of ``tr`` (its point: ``position``, range bias corrected):
         its visible share goes to ``seen_from`` (with the view direction) and, when at least
         ``clean_min_visible_fraction``, the view updates ``clean``."""
         vis = self.visible_fraction(m, tr.facing_world, camera, world_from_camera)
@@ -408,8 +408,7 @@ class FlowerMap:
         thr = self.config.clean_min_visible_fraction
         if thr <= 0 or not (vis >= thr):
             return
-        z = np.asarray(m.position_world if position is None else position, float)
-        R = self._meas_cov(m)
+        z, R = np.asarray(position, float), self._meas_cov(m)
         if tr.clean is None:
             tr.clean = PositionKF.from_measurement(z, R, q_m2_per_s=self.config.position_q_m2_per_s)
         else:
