@@ -7,6 +7,9 @@ teacher from the flower-id map, labelled as such), crop (rectified, masked crops
 (PoseNet, all crops of the frame in one batch), uplift (mask depth, 3D point, covariance,
 world frame). Frames are loaded first, so JPEG/PNG decoding is not timed. Prints a table and
 writes --out (JSON). The machine is shared: the median frame is reported beside the mean.
+With the student, also the streamed throughput (``Estimator.estimate_stream``: detection of the
+next frame on a second thread, overlapping the rest of this one) against the frame-by-frame
+loop timed right after it on the same frames.
 """
 
 from __future__ import annotations
@@ -87,6 +90,28 @@ def main() -> None:
     for k in keys:
         print(f"| {k} | {mean[k]:.1f} | {med[k]:.1f} |")
     print(f"FPS: {res['fps_mean']:.1f} (mean frame), {res['fps_median']:.1f} (median frame)")
+    # streamed (Estimator.estimate_stream): the detector one frame ahead on a worker thread, so
+    # the two cores overlap detection of frame k+1 with crop/orient/uplift of frame k; against
+    # the frame-by-frame loop above (the baseline), same frames, wall clock
+    if det_name.startswith("student") and not args.teacher_masks:
+        streamer = Estimator(est.orienter, det.detect, est.config)
+        frames = [(v.rgb, v.depth_m, v.K, v.world_from_camera) for v in views]
+        for _ in streamer.estimate_stream(frames[: args.warmup]):
+            pass
+        t0 = time.perf_counter()
+        n_meas = [len(r) for r in streamer.estimate_stream(frames)]
+        wall = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for v in views:
+            est.estimate(v.rgb, v.depth_m, v.K, v.world_from_camera, detections=det.detect(v.rgb))
+        wall_seq = time.perf_counter() - t0
+        res["fps_stream"] = len(frames) / wall
+        res["fps_sequential_same_run"] = len(frames) / wall_seq
+        assert n_meas == [r["flowers"] for r in rows], "streamed results differ from the frame-by-frame ones"
+        Path(args.out).write_text(json.dumps(res, indent=2))
+        print(f"streamed (detector one frame ahead on a second thread): {res['fps_stream']:.1f} FPS against "
+              f"{res['fps_sequential_same_run']:.1f} FPS frame by frame right after "
+              f"({res['fps_stream'] / res['fps_sequential_same_run']:.2f}×)")
     # baseline in the same run: the uplift stage without the amodal rim centre, same detections
     from dataclasses import replace
 

@@ -75,6 +75,8 @@ def _fail(e: Exception) -> None:
 def scene_make(out: Path = typer.Argument(..., help="Scene folder to write."),
                seed: int = typer.Option(0, help="Random seed of the plant."),
                held_out: bool = typer.Option(False, "--held-out", help="Use the held-out (test) plant's parameters."),
+               randomize: bool = typer.Option(False, "--randomize",
+                                              help="Domain-randomised training plant: parameters drawn around the default's (by --seed)."),
                n_flowers: Optional[int] = typer.Option(None, help="Override the number of flowers."),
                overwrite: bool = typer.Option(False, help="Replace a non-empty folder.")) -> None:
     """Write the procedural bramble plant (gaussians.ply, flowers.json, scene.json)."""
@@ -83,7 +85,9 @@ def scene_make(out: Path = typer.Argument(..., help="Scene folder to write."),
     from .plant import BrambleParams, make_bramble_plant
     from .scene import save_scene
 
-    params = BrambleParams.held_out() if held_out else BrambleParams.training()
+    if held_out and randomize:
+        _fail(FlopeError("--held-out and --randomize exclude each other"))
+    params = BrambleParams.held_out() if held_out else BrambleParams.randomized(seed) if randomize else BrambleParams.training()
     if n_flowers is not None:
         params = replace(params, n_flowers=n_flowers)
     t0 = time.perf_counter()

@@ -7,6 +7,7 @@ import pytest
 
 from flope.dataset import BopDataset, RenderConfig, make_contact_sheet, render_dataset
 from flope.errors import OutputExistsError
+from flope.views import DepthSensorConfig
 from flope.scene import Flower, GaussianCloud, Scene, save_scene
 from flope.geometry.rotations import frame_from_z
 from flope.views import ViewSamplerConfig
@@ -53,7 +54,7 @@ def test_bop_files_consistent_with_scene(toy_scene_dir, tmp_path):
     n_visible = 0
     for v in ds:
         assert v.rgb.shape == (120, 160, 3) and v.rgb.dtype == np.uint8
-        assert v.depth_m.dtype == np.float32 and v.depth_m.max() < 0.51
+        assert v.depth_m.dtype == np.float32 and v.depth_m.max() <= DepthSensorConfig().max_depth_m + 0.25  # the D405 model's range (+ its noise)
         for g in v.gts:
             f = scene.flower(g.flower_id)
             # a flower's cam_t_m2c taken back to the world by the camera pose is its annotated position

@@ -128,6 +128,40 @@ def test_tiny_training_run_offline(trained):
     assert args["nbs"] == args["batch"]
 
 
+def test_fine_tuning_starts_from_a_flope_checkpoint(trained, tmp_path):
+    """``pretrained=`` takes flope's own checkpoint (e.g. the committed student): it becomes an
+    Ultralytics checkpoint with the same weights; an Ultralytics .pt passes through as it is."""
+    import torch
+
+    from flope.detect.detector import build_model
+    from flope.detect.train import _ultralytics_weights
+    from flope.detect.ultralytics_env import ultralytics_offline
+    from flope.errors import FlopeError
+
+    ultralytics_offline()
+    from ultralytics.nn.tasks import load_checkpoint as ultralytics_load
+
+    pt = _ultralytics_weights(trained, tmp_path)
+    assert pt == tmp_path / "pretrained_from_flope.pt"
+    model, _ = ultralytics_load(str(pt))
+    ref = build_model(load_checkpoint(trained))
+    x = torch.rand(1, 3, 96, 96)
+    def tensors(y):
+        if isinstance(y, torch.Tensor):
+            return [y]
+        return [t for e in (y.values() if isinstance(y, dict) else y) for t in tensors(e)]
+
+    with torch.no_grad():
+        a, b = tensors(ref(x)), tensors(model(x))
+    assert len(a) == len(b) > 0
+    for p, q in zip(a, b):
+        np.testing.assert_allclose(q.numpy(), p.numpy(), atol=1e-5)
+    best = trained.parent / "ultralytics" / "weights" / "best.pt"
+    assert _ultralytics_weights(best, tmp_path) == best
+    with pytest.raises(FlopeError, match="do not exist"):
+        _ultralytics_weights(tmp_path / "nope.pt", tmp_path)
+
+
 def test_detector_output_at_original_resolution(trained, synthetic_dataset):
     from flope.dataset import BopDataset
 

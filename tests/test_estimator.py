@@ -28,7 +28,7 @@ def _scene(h=240, w=320):
     m2 = (xx - 230) ** 2 + (yy - 150) ** 2 <= 10 ** 2
     depth = np.zeros((h, w), np.float32)
     depth[m1] = 0.30
-    depth[m2] = 0.90                        # beyond the D405 range: invalid
+    depth[m2] = 1.80                        # beyond the D405 model's 1.5 m range: invalid
     rgb = np.zeros((h, w, 3), np.uint8)
     rgb[m1 | m2] = 230
     masks = np.stack([m1, m2])
@@ -129,6 +129,62 @@ def test_committed_models_on_a_rendered_held_out_view():
     assert len(t_err) >= 1, gts.keys()
     assert np.median(t_err) < 0.02, t_err
     assert np.median(r_err) < 30.0, r_err
+
+
+def test_a_far_flower_uses_depth_for_range_only():
+    """Beyond the D405's ideal range (shape_max_depth_m) the depth gives the range, with the
+    sensor's larger sigma, but not the facing: the noisy petal plane is not read."""
+    rgb, depth, K, det = _scene()
+    depth[det.masks[1]] = 0.90
+    est = Estimator(StubOrienter(), detector=lambda im: det, config=EstimatorConfig(center_source="detector"))
+    a, b = est(rgb, depth, K, np.eye(4)).measurements
+    assert b.depth_valid and b.depth_m == pytest.approx(0.90, abs=1e-6)
+    assert a.orientation_source == "depth+net" and b.orientation_source == "net"
+    sensor = est.config.sensor.scaled_to(rgb.shape[1])
+    assert b.position_cov_camera[2, 2] > sensor.sigma_m(0.9) ** 2 > 10 * sensor.sigma_m(0.3) ** 2
+    near = Estimator(StubOrienter(), detector=lambda im: det,
+                     config=EstimatorConfig(center_source="detector", shape_max_depth_m=2.0))
+    assert near(rgb, depth, K, np.eye(4)).measurements[1].orientation_source == "depth+net"
+    # a flower the stereo holes mostly erased: a few valid pixels give a sparse depth, trusted less
+    holes = depth.copy()
+    ys, xs = np.nonzero(det.masks[1])
+    holes[ys[6:], xs[6:]] = 0.0
+    c = est(rgb, holes, K, np.eye(4)).measurements[1]
+    assert c.depth_valid and c.depth_source == "sparse" and c.depth_m == pytest.approx(0.90, abs=1e-6)
+    assert c.position_cov_camera[2, 2] > b.position_cov_camera[2, 2] + 0.9 * est.config.sparse_depth_sigma_m ** 2
+
+
+def test_streamed_estimates_equal_frame_by_frame_ones():
+    rgb, depth, K, det = _scene()
+    seen = []
+
+    def detector(im):
+        seen.append(int(im[0, 0, 0]))
+        return det
+
+    frames = []
+    for k in range(5):
+        T = np.eye(4)
+        T[:3, 3] = [0.01 * k, 0.0, 0.0]
+        im = rgb.copy()
+        im[0, 0] = k                              # tells the detector which frame it got
+        frames.append((im, depth, K, T))
+    est = Estimator(StubOrienter(), detector=detector, config=EstimatorConfig(center_source="detector"))
+    one = [est(*f) for f in frames]
+    seen.clear()
+    streamed = list(est.estimate_stream(iter(frames), prefetch=2))
+    assert seen == [0, 1, 2, 3, 4] and len(streamed) == 5   # each frame detected once, in order
+    for a, b in zip(one, streamed):
+        assert len(a) == len(b) == 2
+        for ma, mb in zip(a.measurements, b.measurements):
+            np.testing.assert_allclose(mb.x_world_m, ma.x_world_m, atol=1e-12)
+            np.testing.assert_allclose(mb.R_world_flower, ma.R_world_flower, atol=1e-12)
+        assert {"detect", "detector", "uplift"} <= set(b.timings_ms)
+    assert list(est.estimate_stream([])) == []
+    with pytest.raises(ValueError, match="needs a detector"):
+        list(Estimator(StubOrienter()).estimate_stream(frames))
+    with pytest.raises(ValueError, match="rgb, depth_m, K, world_from_camera"):
+        list(est.estimate_stream([(rgb, depth, K)]))
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="no committed PoseNet")

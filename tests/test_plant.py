@@ -169,6 +169,27 @@ def test_training_and_held_out_differ(default_plant, held_out_plant):
     assert side_strength(held_out_plant) > side_strength(default_plant)
 
 
+def test_randomized_training_plants(tmp_path):
+    """`flope scene make --randomize`: parameters drawn around the default's, one set per seed."""
+    from typer.testing import CliRunner
+
+    from flope.cli import app
+
+    a, b, d = BrambleParams.randomized(5), BrambleParams.randomized(6), BrambleParams.training()
+    assert a == BrambleParams.randomized(5) and a != b
+    for p in (a, b):
+        assert 18 <= p.n_flowers <= 28 and 0.0 <= p.petal_pink <= 0.6
+        s = p.flower_radius_range[0] / d.flower_radius_range[0]
+        assert 0.85 <= s <= 1.2 and p.flower_radius_range[1] / d.flower_radius_range[1] == pytest.approx(s)
+        assert all(0.0 <= c <= 1.0 for c in (*p.leaf_top_color, *p.pot_color, *p.petal_color))
+    r = CliRunner().invoke(app, ["scene", "make", str(tmp_path / "r"), "--seed", "5", "--randomize", "--n-flowers", "3"])
+    assert r.exit_code == 0, r.output
+    meta = load_scene(tmp_path / "r").meta["params"]
+    assert meta["petal_pink"] == pytest.approx(a.petal_pink) and meta["n_flowers"] == 3
+    r = CliRunner().invoke(app, ["scene", "make", str(tmp_path / "x"), "--randomize", "--held-out"])
+    assert r.exit_code == 2 and "exclude each other" in r.output
+
+
 def test_scene_round_trip(tmp_path):
     s = make_bramble_plant(small_params(sh_degree=1), 3)
     save_scene(tmp_path / "plant", s)

@@ -44,18 +44,24 @@ def test_mask_depth_robust_and_invalid_flagged():
     d = np.zeros(m.shape, np.float32)
     d[m] = 0.3 + rng.normal(0, 0.001, m.sum())
     d[m & (rng.random(m.shape) < 0.1)] = 0.05          # outliers below range
-    d[m & (rng.random(m.shape) < 0.05)] = 2.0          # outliers beyond range
+    d[m & (rng.random(m.shape) < 0.05)] = 2.0          # outliers beyond range (1.5 m)
     md = mask_depth(d, m, np.array([80.0, 60.0]))
     assert md.valid and md.source == "center" and abs(md.depth_m - 0.3) < 0.002
     md = mask_depth(d, m, None)
     assert md.valid and md.source == "mask" and abs(md.depth_m - 0.3) < 0.002
-    # all depth beyond the sensor range (D405: 0.5 m) -> invalid, never a crash
-    md = mask_depth(np.full(m.shape, 0.8, np.float32), m, np.array([80.0, 60.0]))
+    # all depth beyond the sensor range (the D405 model's 1.5 m) -> invalid, never a crash
+    md = mask_depth(np.full(m.shape, 1.8, np.float32), m, np.array([80.0, 60.0]))
     assert not md.valid and np.isnan(md.depth_m) and md.source == "none"
-    # too few valid pixels -> invalid
+    # too few valid pixels -> a "sparse" depth (their median) from min_pixels_sparse on, else invalid
     d2 = np.zeros(m.shape, np.float32)
     d2[60, 78:83] = 0.3
-    assert not mask_depth(d2, m, np.array([80.0, 60.0]), DepthConfig(min_pixels=15, min_center_pixels=8)).valid
+    d2[60, 78] = 0.9                                   # one stray pixel: the median ignores it
+    sp = mask_depth(d2, m, np.array([80.0, 60.0]), DepthConfig(min_pixels=15, min_center_pixels=8))
+    assert sp.valid and sp.source == "sparse" and sp.n_valid == 5 and sp.depth_m == pytest.approx(0.3)
+    assert not mask_depth(d2, m, np.array([80.0, 60.0]), DepthConfig(min_pixels=15, min_center_pixels=8,
+                                                                     min_pixels_sparse=6)).valid
+    assert not mask_depth(d2, m, np.array([80.0, 60.0]), DepthConfig(min_pixels=15, min_center_pixels=8,
+                                                                     min_pixels_sparse=0)).valid
     # empty mask, NaN centre: invalid, no crash
     assert not mask_depth(d, np.zeros_like(m), np.array([np.nan, np.nan])).valid
     d3 = d.copy()

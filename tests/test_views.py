@@ -59,7 +59,7 @@ def test_depth_sensor_range_holes_and_noise(rng):
     h, w = 120, 160
     z = np.full((h, w), 0.3, np.float32)
     z[:, :40] = 0.05     # too close
-    z[:, 120:] = 0.8     # too far
+    z[:, 120:] = 1.8     # too far (beyond max_depth_m 1.5)
     z[:10, :] = 0.0      # renderer saw nothing
     z[60:, 60:100] = 0.2  # a step: edge holes along its border
     cfg = DepthSensorConfig(dropout_prob=0.0)
@@ -73,6 +73,24 @@ def test_depth_sensor_range_holes_and_noise(rng):
     s_far = np.std(simulate_depth(np.full((h, w), 0.45, np.float32), rng, cfg)[20:-20, 20:-20])
     assert s_far > 5 * s_near                               # noise grows ~ z²
     assert s_far == pytest.approx(cfg.sigma_m(0.45), rel=0.5)
+
+
+def test_depth_sensor_beyond_ideal_range_is_noisier_but_present(rng):
+    """Past the D405's 50 cm ideal range depth is still returned, with faster-growing error and
+    more dropouts; ``max_depth_m=0.5`` gives the ideal-range-only sensor."""
+    cfg = DepthSensorConfig()
+    assert cfg.sigma_m(0.5) == pytest.approx(DepthSensorConfig(far_subpixel_gain=0.0).sigma_m(0.5))
+    assert cfg.sigma_m(1.0) == pytest.approx(2.0 * DepthSensorConfig(far_subpixel_gain=0.0).sigma_m(1.0) - cfg.sigma0_m)
+    z = np.full((200, 200), 0.9, np.float32)
+    d = simulate_depth(z, rng, cfg)
+    inner = d[20:-20, 20:-20]
+    valid = inner > 0
+    assert 0.9 < valid.mean() < 1.0                        # present, with more holes than near
+    near = simulate_depth(np.full((200, 200), 0.3, np.float32), rng, cfg)[20:-20, 20:-20] > 0
+    assert valid.mean() < near.mean()
+    assert np.std(inner[valid]) == pytest.approx(cfg.sigma_m(0.9), rel=0.5)
+    assert abs(float(np.median(inner[valid])) - 0.9) < 3 * cfg.sigma_m(0.9)
+    assert np.all(simulate_depth(z, rng, DepthSensorConfig(max_depth_m=0.5)) == 0)
 
 
 def test_depth_uint16_roundtrip():

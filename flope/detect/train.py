@@ -15,10 +15,11 @@ asked), and writes::
 
 from __future__ import annotations
 
+import pickle
 import time
 from pathlib import Path
 
-from ..errors import OutputExistsError
+from ..errors import FlopeError, OutputExistsError
 from ..io_utils import write_json_atomic
 from ._util import dataset_root, open_dataset, pick_device
 from .detector import save_checkpoint
@@ -42,6 +43,31 @@ def resolve_teacher(teacher) -> Teacher | TeacherLabels:
             return TeacherLabels(teacher)
         return make_teacher(str(teacher))
     return teacher
+
+
+def _ultralytics_weights(pretrained: str | Path, out: Path) -> Path:
+    """``pretrained`` as a file Ultralytics can start from: an Ultralytics ``.pt`` as it is; a
+    flope detector checkpoint (``format: flope.detector/1``, e.g. the committed student) is
+    rebuilt and written as ``OUT/pretrained_from_flope.pt`` (an Ultralytics checkpoint dict)."""
+    import torch
+
+    from ..io_utils import atomic_path
+    from .detector import CHECKPOINT_FORMAT, build_model, load_checkpoint
+
+    path = Path(pretrained)
+    if not path.exists():
+        raise FlopeError(f"{path}: pretrained weights do not exist")
+    try:
+        head = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, AttributeError):  # an Ultralytics .pt: a pickled model
+        return path
+    if not (isinstance(head, dict) and head.get("format") == CHECKPOINT_FORMAT):
+        return path
+    model = build_model(load_checkpoint(path), path).train()
+    dst = out / "pretrained_from_flope.pt"
+    with atomic_path(dst, suffix=".pt") as tmp:
+        torch.save({"model": model, "train_args": {}}, tmp)
+    return dst
 
 
 def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=None, val_teacher=None,
@@ -79,7 +105,7 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
                 project=str(out), name="ultralytics", exist_ok=True, patience=int(patience), verbose=verbose,
                 nbs=int(nbs) if nbs else int(batch))
     if pretrained:
-        args["pretrained"] = str(pretrained)
+        args["pretrained"] = str(_ultralytics_weights(pretrained, out))
     args.update(ultralytics_args)
     t1 = time.perf_counter()
     metrics = yolo.train(**args)

@@ -45,7 +45,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterable, Iterator, Protocol
 
 import numpy as np
 
@@ -194,6 +194,13 @@ class EstimatorConfig:
     # (sub-mm pixel sigma at 6 cm) pulled a blind finish's aim mm off. () : none
     partial_sigma_vis_knots: tuple = (0.07, 0.22, 0.37, 0.52, 0.7)
     partial_sigma_m: tuple = (0.0061, 0.0051, 0.0024, 0.0011, 0.0)
+    # the depth's shape (petal plane -> facing, rim circle -> centre) is read only this near:
+    # beyond the D405's ideal range the depth noise is a large part of a flower's size, so a far
+    # flower keeps PoseNet's facing and the mask centre and uses the depth for its range only
+    shape_max_depth_m: float = 0.5
+    # a "sparse" depth (DepthConfig.min_pixels_sparse .. min_pixels valid pixels) gets this
+    # extra depth sigma (see the calibration note in the README's Table I section)
+    sparse_depth_sigma_m: float = 0.01
 
 
 class Estimator:
@@ -219,6 +226,51 @@ class Estimator:
 
     def __call__(self, rgb, depth_m, K, world_from_camera, detections=None) -> EstimatorResult:
         return self.estimate(rgb, depth_m, K, world_from_camera, detections)
+
+    def estimate_stream(self, frames: Iterable[tuple], prefetch: int = 1) -> Iterator[EstimatorResult]:
+        """P(I, D) over a stream of frames ``(rgb, depth_m, K, world_from_camera)``, results in
+        frame order: the detector runs ``prefetch`` frame(s) ahead on a worker thread while this
+        thread crops, orients and uplifts the previous frame, so on two cores the two halves
+        overlap (the detector's ONNX Runtime and OpenCV release the GIL). The same results as
+        ``estimate`` frame by frame; only the detector runs on the worker (one at a time, so a
+        detector need not be thread-safe). ``timings_ms["detect"]`` is the wait for the
+        detections (0 when they were ready); ``timings_ms["detector"]`` the detector's own time."""
+        if self.detector is None:
+            raise ValueError("estimate_stream needs a detector (Estimator(orienter, detector, ...))")
+        if prefetch < 1:
+            raise ValueError(f"prefetch must be >= 1, got {prefetch}")
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        def timed_detect(rgb):
+            t0 = time.perf_counter()
+            d = self.detector(rgb)
+            return d, (time.perf_counter() - t0) * 1e3
+
+        it = iter(frames)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="flope-detect") as pool:
+            pending: deque = deque()
+
+            def submit() -> None:
+                f = next(it, None)
+                if f is not None:
+                    f = tuple(f)
+                    if len(f) != 4:
+                        raise ValueError(f"a frame is (rgb, depth_m, K, world_from_camera), got {len(f)} items")
+                    pending.append((f, pool.submit(timed_detect, np.asarray(f[0]))))
+
+            for _ in range(prefetch + 1):
+                submit()
+            while pending:
+                f, fut = pending.popleft()
+                submit()
+                t0 = time.perf_counter()
+                det, det_ms = fut.result()
+                wait_ms = (time.perf_counter() - t0) * 1e3
+                res = self.estimate(*f, detections=det)
+                res.timings_ms["detect"] = wait_ms
+                res.timings_ms["detector"] = det_ms
+                yield res
 
     def estimate(self, rgb: np.ndarray, depth_m: np.ndarray | None, K: np.ndarray, world_from_camera: np.ndarray,
                  detections=None) -> EstimatorResult:
@@ -275,7 +327,8 @@ class Estimator:
             if cfg.center_rim and depth_m is not None:
                 rim = fit_rim_circle(depth_m, masks[i], K, cfg.depth, boxes[i], min_span_deg=cfg.rim_min_span_deg,
                                      min_tips=cfg.rim_min_tips, min_depth_points=15)
-                if rim is not None and np.hypot(*(rim.center_uv - use[i])) < \
+                if rim is not None and float(rim.center_camera_m[2]) <= cfg.shape_max_depth_m and \
+                        np.hypot(*(rim.center_uv - use[i])) < \
                         K[0, 0] * rim.radius_m / float(rim.center_camera_m[2]):
                     use[i], c_src = rim.center_uv, "rim"
             md = mask_depth(depth_m, masks[i], use[i], cfg.depth, boxes[i]) if depth_m is not None else None
@@ -294,7 +347,7 @@ class Estimator:
             npx = float(m_roi.sum())
             rot_sigma = self._rot_sigma * float(np.clip(np.sqrt(2000.0 * px_scale ** 2 / max(npx, 1.0)), 1.0, 3.0))
             R_c, o_src = R_cam[i], "net"
-            if cfg.orientation == "depth+net" and depth_m is not None and valid:
+            if cfg.orientation == "depth+net" and depth_m is not None and valid and z <= cfg.shape_max_depth_m:
                 pf = fit_petal_plane(depth_m, masks[i], K, cfg.depth, boxes[i], max_planarity=cfg.plane_max_planarity,
                                      trim_m=cfg.plane_trim_m)
                 if pf.valid:
@@ -309,6 +362,8 @@ class Estimator:
                 ray = x_cam / max(float(np.linalg.norm(x_cam)), 1e-12)
                 cos_view = float(-R_c[:, 2] @ ray)      # 1: the camera looks straight at the flower's front
                 sig_z = float(np.hypot(sensor.sigma_m(z), depth_bias_sigma_m(cos_view, cfg)))
+                if src == "sparse":
+                    sig_z = float(np.hypot(sig_z, cfg.sparse_depth_sigma_m))
                 if cfg.origin_offset_m and cos_view >= np.cos(np.radians(cfg.origin_offset_max_deg)):
                     x_cam = x_cam + cfg.origin_offset_m * R_c[:, 2]
             cov = point_covariance(use[i], z, K, sigma_px, sig_z) if np.isfinite(z) else np.full((3, 3), np.inf)

@@ -109,6 +109,49 @@ class BrambleParams:
         return cls()
 
     @classmethod
+    def randomized(cls, seed: int) -> "BrambleParams":
+        """A domain-randomised training plant: the default's parameters drawn from broad ranges
+        around it (flower count, size, clustering, facing spread, occlusion, petal tint and
+        leaf colours, pot colour, lighting), deterministic for ``seed``. For detector training
+        data that covers plants other than the default (sim-to-real practice); the held-out test
+        plant is never used to train. Ranges: see the code below."""
+        import numpy as np
+
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x6A7D]))
+        u = rng.uniform
+        d = cls()
+
+        def jitter(c: Vec3, a: float) -> Vec3:
+            return tuple(float(np.clip(x + u(-a, a), 0.0, 1.0)) for x in c)
+
+        s = u(0.85, 1.2)
+        side = u(0, 360) if rng.random() < 0.5 else None
+        return replace(
+            d,
+            n_flowers=int(rng.integers(18, 29)),
+            flower_radius_range=(d.flower_radius_range[0] * s, d.flower_radius_range[1] * s),
+            cluster_fraction=u(0.2, 0.7),
+            flower_height_range=(u(0.25, 0.5), u(0.85, 1.0)),
+            flower_side_deg=side,
+            flower_side_strength=u(0.2, 0.8) if side is not None else 0.0,
+            facing_up_bias=u(0.1, 0.45),
+            facing_spread_deg=u(25.0, 50.0),
+            downward_fraction=u(0.05, 0.25),
+            occluded_fraction=u(0.15, 0.4),
+            petal_color=jitter(d.petal_color, 0.03),
+            petal_pink=u(0.0, 0.6),
+            pistil_color=jitter(d.pistil_color, 0.06),
+            n_leaves=int(rng.integers(40, 53)),
+            leaf_size=d.leaf_size * u(0.9, 1.15),
+            five_leaflet_fraction=u(0.2, 0.7),
+            leaf_top_color=jitter(d.leaf_top_color, 0.05),
+            leaf_bottom_color=jitter(d.leaf_bottom_color, 0.05),
+            pot_color=tuple(float(x) for x in u(0.05, 0.7, 3)),
+            sun_strength=u(0.35, 0.6),
+            ambient=u(0.55, 0.8),
+        )
+
+    @classmethod
     def held_out(cls) -> "BrambleParams":
         """The test plant: different flower count, distribution and clustering, and slightly
         different colours (a second reconstructed plant in the same greenhouse)."""

@@ -9,8 +9,9 @@ Two depth conventions (docs/conventions.md), always named:
 The depth of a flower is a robust statistic (median) of the valid depth pixels of its instance
 mask, eroded (edges of a stereo depth map are unreliable) and restricted to the sensor range;
 pixels near the flower's 2D centre are preferred (the flower origin is the pistil, the centre
-of the mask). Too few valid pixels marks the depth **invalid** (``valid=False``); nothing
-raises on bad depth.
+of the mask). Fewer than ``min_pixels`` valid pixels give a ``"sparse"`` depth (their median,
+from ``min_pixels_sparse`` on) and fewer still mark the depth **invalid** (``valid=False``);
+nothing raises on bad depth.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def camera_to_world(world_from_camera: np.ndarray, p_camera: np.ndarray) -> np.n
 class MaskDepth:
     """A flower's depth from its mask: ``depth_m`` (NaN when invalid), ``valid``, ``n_valid``
     pixels used, ``mad_m`` (median absolute deviation of those pixels), ``source``
-    ("center", "mask" or "none")."""
+    ("center", "mask", "sparse" or "none")."""
 
     depth_m: float
     valid: bool
@@ -71,9 +72,12 @@ class DepthConfig:
     """How a flower's depth is read from a depth image (metres)."""
 
     min_depth_m: float = 0.07
-    max_depth_m: float = 0.50
+    max_depth_m: float = 1.5       # the sensor's (DepthSensorConfig.max_depth_m); beyond, depth invalid
     erode_px: int = 3            # at 1280×720; capped for small masks
-    min_pixels: int = 15         # fewer valid pixels -> depth invalid
+    min_pixels: int = 15         # fewer valid pixels -> only a "sparse" depth, or invalid
+    # from min_pixels_sparse to min_pixels valid pixels (a small far flower the stereo holes
+    # mostly erased): their median, source "sparse" (the estimator trusts it less); 0: invalid
+    min_pixels_sparse: int = 3
     center_radius_frac: float = 0.35  # the central disc: this fraction of the mask's equivalent radius
     min_center_pixels: int = 8
     convention: str = "z"
@@ -127,6 +131,9 @@ def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | No
             return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "center")
     vals = vals_all
     if len(vals) < config.min_pixels:
+        if config.min_pixels_sparse and len(vals) >= config.min_pixels_sparse:
+            med = float(np.median(vals))
+            return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "sparse")
         return MaskDepth(float("nan"), False, int(len(vals)), float("nan"), "none")
     med = float(np.median(vals))
     return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "mask")

@@ -1,15 +1,21 @@
 """A RealSense D405-like depth sensor model applied to a rendered z-depth image.
 
-The D405 is a short-range active-IR-free stereo camera (18 mm baseline) tuned for 7–50 cm.
-Stereo depth error grows with the square of distance:
-``σ_z(z) = σ_0 + z² · subpixel / (f_px · baseline)``; outside its range and at depth
-discontinuities (where the two views disagree) it returns no depth. This model reproduces
-those effects:
+The D405 is a short-range active-IR-free stereo camera (18 mm baseline) tuned for 7–50 cm
+(its "ideal range"). Stereo depth error grows with the square of distance:
+``σ_z(z) = σ_0 + z² · subpixel(z) / (f_px · baseline)``. Beyond the ideal range the camera
+still returns depth (the SDK does not clip it; the FloPE authors' code reads depth out to
+2.5–3 m), but it becomes unreliable, as the paper found: its optics are focused near, so the
+far image blurs and the stereo match worsens — ``subpixel(z)`` grows by ``far_subpixel_gain``
+per ideal range beyond ``ideal_max_m`` (σ_z 1.9 mm at 0.5 m, 14 mm at 1 m, 46 mm at 1.5 m
+with the defaults; half of it a smooth field that does not average out over a flower), and
+more pixels drop out (``far_dropout_gain``). Too close, too far (``max_depth_m``) and at
+depth discontinuities (where the two views disagree) it returns no depth. This model
+reproduces those effects:
 
 - invalid (0) outside ``[min_depth_m, max_depth_m]`` and where the renderer saw nothing;
 - holes at depth edges: pixels whose 3×3 neighbourhood spans more than ``edge_jump_m``
   (relative to depth), grown by ``edge_dilate_px``;
-- random dropouts: ``dropout_prob`` of the pixels, in small blobs;
+- random dropouts: ``dropout_prob`` of the pixels, in small blobs (more beyond the ideal range);
 - noise: per-pixel Gaussian plus a smooth low-frequency field, both scaled by ``σ_z(z)``;
 - quantisation to ``depth_scale_mm`` on disk.
 
@@ -27,7 +33,10 @@ import numpy as np
 @dataclass(frozen=True)
 class DepthSensorConfig:
     min_depth_m: float = 0.07
-    max_depth_m: float = 0.50
+    max_depth_m: float = 1.5       # no depth beyond (0.5 = only the ideal range: the pre-2026-12-16 model)
+    ideal_max_m: float = 0.50      # the D405's ideal range ends here; beyond it the error grows faster
+    far_subpixel_gain: float = 1.0  # subpixel × (1 + gain·(z − ideal_max)/ideal_max) beyond ideal_max
+    far_dropout_gain: float = 2.0   # dropout_prob × (1 + gain·(z − ideal_max)/ideal_max) beyond ideal_max
     baseline_m: float = 0.018
     focal_px: float = 645.0        # at the depth image's resolution (1280×720 D405)
     subpixel: float = 0.08         # stereo matching error in pixels (RealSense typical 0.05-0.1)
@@ -40,7 +49,12 @@ class DepthSensorConfig:
 
     def sigma_m(self, z_m: np.ndarray) -> np.ndarray:
         """Standard deviation of depth noise at z-depth ``z_m`` (metres)."""
-        return self.sigma0_m + np.square(z_m) * self.subpixel / (self.focal_px * self.baseline_m)
+        return self.sigma0_m + np.square(z_m) * self.subpixel * self.far_factor(z_m, self.far_subpixel_gain) / (
+            self.focal_px * self.baseline_m)
+
+    def far_factor(self, z_m, gain: float):
+        """1 within the ideal range, ``1 + gain · (z − ideal_max) / ideal_max`` beyond it."""
+        return 1.0 + gain * np.maximum(0.0, np.asarray(z_m) - self.ideal_max_m) / self.ideal_max_m
 
     def scaled_to(self, width: int, ref_width: int = 1280) -> "DepthSensorConfig":
         from dataclasses import replace
@@ -64,7 +78,7 @@ def simulate_depth(depth_z_m: np.ndarray, rng: np.random.Generator,
         edges = cv2.dilate(edges.astype(np.uint8), np.ones((2 * config.edge_dilate_px + 1,) * 2, np.uint8)) > 0
     valid &= ~edges
     if config.dropout_prob > 0:
-        seeds = rng.random((h, w)) < config.dropout_prob
+        seeds = rng.random((h, w)) < config.dropout_prob * config.far_factor(z, config.far_dropout_gain)
         blobs = cv2.dilate(seeds.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         valid &= ~blobs
     sigma = config.sigma_m(z)
