@@ -46,7 +46,7 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
                    extra: list[Path] = typer.Option([], "--extra", help="More training BOP datasets (e.g. renders of other plants); all their views train. Repeatable."),
                    epochs: int = typer.Option(60), imgsz: int = typer.Option(640), batch: int = typer.Option(16),
                    model: str = typer.Option("yolo11n-seg.yaml", help="Ultralytics model yaml."),
-                   pretrained: Optional[Path] = typer.Option(None, help="Local pretrained Ultralytics .pt to start from."),
+                   pretrained: Optional[Path] = typer.Option(None, help="Weights to start from: a local Ultralytics .pt or a flope detector checkpoint (e.g. the committed student)."),
                    device: Optional[str] = typer.Option(None, help="cpu / cuda / cuda:1; default: CUDA when available."),
                    workers: int = typer.Option(2), seed: int = typer.Option(0),
                    val_fraction: float = typer.Option(0.1, help="Share of DATASET's views kept for validation when --val is not given."),

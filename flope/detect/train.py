@@ -79,7 +79,8 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
     """Train the student on ``dataset`` (path or BopDataset) labelled by ``teacher``; returns
     ``OUT/detector.pt``. ``ultralytics_args`` go to ``YOLO.train`` unchanged (e.g. ``mosaic=0.5``,
     ``fraction=0.1``, ``val=False``). ``pretrained``: a local Ultralytics ``.pt`` to start from
-    (trusted file, read by Ultralytics); None trains from scratch. ``nbs``: Ultralytics' nominal
+    (trusted file, read by Ultralytics) or a flope detector checkpoint (e.g. the committed
+    student, converted by :func:`_ultralytics_weights`); None trains from scratch. ``nbs``: Ultralytics' nominal
     batch size; it accumulates gradients over ``nbs / batch`` batches per optimizer step (its
     default 64 gives only ~150 steps in 30 CPU epochs of 300 views at batch 16, far too few from
     scratch), so flope defaults it to ``batch``: one step per batch. ``extra_datasets``: more

@@ -324,14 +324,17 @@ class Estimator:
             bx1, by1 = int(min(w, np.ceil(boxes[i, 2]) + 1)), int(min(h, np.ceil(boxes[i, 3]) + 1))
             m_roi = masks[i][by0:by1, bx0:bx1]
             c_src = cfg.center_source
-            if cfg.center_rim and depth_m is not None:
+            md = mask_depth(depth_m, masks[i], use[i], cfg.depth, boxes[i]) if depth_m is not None else None
+            # the rim circle only within shape_max_depth_m (read off the mask's depth first: a far
+            # flower's fit would be thrown away, and it is the costly step)
+            if cfg.center_rim and md is not None and md.valid and md.depth_m <= cfg.shape_max_depth_m:
                 rim = fit_rim_circle(depth_m, masks[i], K, cfg.depth, boxes[i], min_span_deg=cfg.rim_min_span_deg,
                                      min_tips=cfg.rim_min_tips, min_depth_points=15)
                 if rim is not None and float(rim.center_camera_m[2]) <= cfg.shape_max_depth_m and \
                         np.hypot(*(rim.center_uv - use[i])) < \
                         K[0, 0] * rim.radius_m / float(rim.center_camera_m[2]):
                     use[i], c_src = rim.center_uv, "rim"
-            md = mask_depth(depth_m, masks[i], use[i], cfg.depth, boxes[i]) if depth_m is not None else None
+                    md = mask_depth(depth_m, masks[i], use[i], cfg.depth, boxes[i])
             if md is not None and md.valid:
                 z = md.depth_m
                 if cfg.depth.convention == "ray":
