@@ -136,7 +136,7 @@ def test_fine_tuning_starts_from_a_flope_checkpoint(trained, tmp_path):
     from flope.detect.detector import build_model
     from flope.detect.train import _ultralytics_weights
     from flope.detect.ultralytics_env import ultralytics_offline
-    from flope.errors import FlopeError
+    from flope.errors import FlopeError, FormatError
 
     ultralytics_offline()
     from ultralytics.nn.tasks import load_checkpoint as ultralytics_load
@@ -158,6 +158,8 @@ def test_fine_tuning_starts_from_a_flope_checkpoint(trained, tmp_path):
         np.testing.assert_allclose(q.numpy(), p.numpy(), atol=1e-5)
     best = trained.parent / "ultralytics" / "weights" / "best.pt"
     assert _ultralytics_weights(best, tmp_path) == best
+    with pytest.raises(FormatError, match="not a flope detector checkpoint"):   # a clear error, not a pickle one
+        load_checkpoint(best)
     with pytest.raises(FlopeError, match="do not exist"):
         _ultralytics_weights(tmp_path / "nope.pt", tmp_path)
 

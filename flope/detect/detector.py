@@ -26,6 +26,7 @@ Images in RGB (docs/conventions.md); boxes pixel-edge ``x1 y1 x2 y2``; centres p
 from __future__ import annotations
 
 import hashlib
+import pickle
 import time
 from pathlib import Path
 
@@ -105,7 +106,7 @@ def load_checkpoint(path: str | Path) -> dict:
         raise FormatError(path, "<file>", "does not exist")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, OSError, EOFError) as e:
+    except (pickle.UnpicklingError, RuntimeError, OSError, EOFError) as e:  # an Ultralytics .pt: a pickled model
         raise FormatError(path, "<file>", f"not a flope detector checkpoint ({type(e).__name__}: {str(e)[:200]}); "
                           "an Ultralytics best.pt converts with flope.detect.convert_ultralytics_checkpoint") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:

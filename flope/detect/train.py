@@ -15,11 +15,10 @@ asked), and writes::
 
 from __future__ import annotations
 
-import pickle
 import time
 from pathlib import Path
 
-from ..errors import FlopeError, OutputExistsError
+from ..errors import FlopeError, FormatError, OutputExistsError
 from ..io_utils import write_json_atomic
 from ._util import dataset_root, open_dataset, pick_device
 from .detector import save_checkpoint
@@ -52,18 +51,16 @@ def _ultralytics_weights(pretrained: str | Path, out: Path) -> Path:
     import torch
 
     from ..io_utils import atomic_path
-    from .detector import CHECKPOINT_FORMAT, build_model, load_checkpoint
+    from .detector import build_model, load_checkpoint
 
     path = Path(pretrained)
     if not path.exists():
         raise FlopeError(f"{path}: pretrained weights do not exist")
     try:
-        head = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, AttributeError):  # an Ultralytics .pt: a pickled model
+        ckpt = load_checkpoint(path)
+    except FormatError:  # not flope's format (an Ultralytics .pt): Ultralytics reads it
         return path
-    if not (isinstance(head, dict) and head.get("format") == CHECKPOINT_FORMAT):
-        return path
-    model = build_model(load_checkpoint(path), path).train()
+    model = build_model(ckpt, path).train()
     dst = out / "pretrained_from_flope.pt"
     with atomic_path(dst, suffix=".pt") as tmp:
         torch.save({"model": model, "train_args": {}}, tmp)
