@@ -130,13 +130,14 @@ def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | No
             med = float(np.median(vals))
             return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "center")
     vals = vals_all
-    if len(vals) < config.min_pixels:
-        if config.min_pixels_sparse and len(vals) >= config.min_pixels_sparse:
-            med = float(np.median(vals))
-            return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "sparse")
+    if len(vals) >= config.min_pixels:
+        source = "mask"
+    elif config.min_pixels_sparse and len(vals) >= config.min_pixels_sparse:
+        source = "sparse"
+    else:
         return MaskDepth(float("nan"), False, int(len(vals)), float("nan"), "none")
     med = float(np.median(vals))
-    return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "mask")
+    return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), source)
 
 
 def point_covariance(uv: np.ndarray, z: float, K: np.ndarray, sigma_px: float, sigma_z: float) -> np.ndarray:
