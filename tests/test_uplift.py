@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from flope.pose.uplift import DepthConfig, camera_to_world, mask_depth, point_covariance, ray_depth_to_z, uplift
+from flope.pose.uplift import (DepthConfig, camera_to_world, mask_depth, point_covariance, ray_depth_to_z,
+                               ring_depth_range, uplift)
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -86,6 +87,63 @@ def test_mask_depth_of_a_thin_ragged_mask_erodes_less_instead_of_failing():
     d2 = np.where(disc, 0.3, 0.0).astype(np.float32)
     d2[disc & ~cv2.erode(disc.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)] = 0.45
     assert abs(mask_depth(d2, disc, None).depth_m - 0.3) < 1e-6
+
+
+def _hidden_flower(h=120, w=160):
+    """A flower disc with no valid depth of its own (stereo holes), a leaf at 0.40 m over its
+    left side and the plant behind it at 0.70 m."""
+    yy, xx = np.mgrid[:h, :w]
+    mask = (xx - 80) ** 2 + (yy - 60) ** 2 <= 8 ** 2
+    depth = np.full((h, w), 0.70, np.float32)
+    depth[:, :76] = 0.40
+    depth[mask] = 0.0
+    return mask, depth, np.array([72.0, 52.0, 89.0, 69.0])
+
+
+def test_ring_depth_range_reads_the_depth_around_a_mask():
+    mask, depth, box = _hidden_flower()
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    ring_px = 6
+    lo, hi = ring_depth_range(depth, mask, box, K, ring_px)
+    # by hand: the pixels within 6 px (dilated square kernel) of the disc, outside it
+    m = mask.astype(np.uint8)
+    ring = (cv2.dilate(m, np.ones((13, 13), np.uint8)) > 0) & ~mask
+    vals = depth[ring]
+    assert lo == pytest.approx(float(np.median(vals))) and hi == pytest.approx(float(np.percentile(vals, 90)))
+    assert hi == pytest.approx(0.70) and 0.40 <= lo <= 0.70
+    # nothing valid around the mask (beyond the sensor range), or an empty mask: None
+    far = np.where(mask, 0.0, 2.0).astype(np.float32)
+    assert ring_depth_range(far, mask, box, K, ring_px) is None
+    assert ring_depth_range(depth, np.zeros_like(mask), box, K, ring_px) is None
+    # ray-length depth comes back as z-depth
+    yy, xx = np.mgrid[:depth.shape[0], :depth.shape[1]]
+    rays = np.stack([(xx - K[0, 2]) / K[0, 0], (yy - K[1, 2]) / K[1, 1], np.ones_like(xx, float)], -1)
+    ray_depth = (depth * np.linalg.norm(rays, axis=-1)).astype(np.float32)
+    lo_r, hi_r = ring_depth_range(ray_depth, mask, box, K, ring_px, DepthConfig(convention="ray"))
+    assert lo_r == pytest.approx(lo, abs=1e-5) and hi_r == pytest.approx(hi, abs=1e-5)
+
+
+def test_estimator_clips_the_size_prior_to_the_depth_around_a_depthless_flower():
+    from flope.detect.types import Detections
+    from flope.estimator import Estimator, EstimatorConfig
+    from tests.test_estimator import StubOrienter
+
+    mask, depth, box = _hidden_flower()
+    depth[depth == 0.70] = 0.95                      # the plant behind, farther than the size says
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    rgb = np.repeat(np.where(mask[..., None], 230, 0).astype(np.uint8), 3, axis=2)
+    det = Detections(box[None], np.array([0.9]), np.array([[80.0, 60.0]]), mask[None], mask.shape)
+    cfg = EstimatorConfig(orientation="net", ring_fallback_px=6)
+    m = Estimator(StubOrienter(), config=cfg).estimate(rgb, depth, K, np.eye(4), detections=det).measurements[0]
+    m0 = Estimator(StubOrienter(), config=EstimatorConfig(orientation="net", ring_fallback_px=0)).estimate(
+        rgb, depth, K, np.eye(4), detections=det).measurements[0]
+    # the size prior alone: radius 8 px at f = 200 -> z = 200 * 0.0149 / 8 = 0.37 m, in front of the
+    # leaf that hides it; clipped, it lies within the ring's [median, p90] = [0.95, 0.95]
+    assert m0.depth_source == "size" and m0.depth_m < 0.40
+    lo, hi = ring_depth_range(depth, mask, box, K, 6)
+    assert m.depth_source == "ring" and not m.depth_valid and lo <= m.depth_m <= hi
+    assert m.x_camera_m[2] == pytest.approx(m.depth_m)
+    assert m.position_cov_camera[2, 2] == pytest.approx((cfg.size_rel_sigma * m.depth_m) ** 2, rel=1e-6)
 
 
 def test_point_covariance_grows_with_depth():

@@ -19,7 +19,8 @@ Per detected flower (one :class:`FlowerMeasurement` each):
 4. **uplift** — the robust depth of the mask near the centre (:func:`flope.pose.uplift.mask_depth`,
    z-depth unless ``depth.convention == "ray"``) lifts the centre to ``x_camera``; with too few
    valid depth pixels the depth is flagged invalid and the position falls back to the
-   apparent size of the flower (``flower_radius_m`` prior), with a large covariance.
+   apparent size of the flower (``flower_radius_m`` prior), clipped to the range of the depth
+   just around the mask (``ring_fallback_px``), with a large covariance.
    Finally ``world_from_camera`` maps pose and covariance to the world.
 5. **depth refinement of the orientation** (``orientation="depth+net"``, default): the flower
    frame's z is the petal plane's normal (docs/conventions.md), which the depth measures: a PCA
@@ -53,7 +54,7 @@ from ..geometry.rotations import project_to_so3
 from ..pose.crops import crop_point_to_image, extract_crops
 from ..pose.infer import DEFAULT_MODEL, Orienter
 from ..pose.uplift import (DepthConfig, camera_to_world, fit_petal_plane, fit_rim_circle, mask_depth, pixel_rays,
-                           point_covariance, uplift)
+                           point_covariance, ring_depth_range, uplift)
 from ..refine.measurement import RangeBiasModel
 from ..views.depth_sensor import DepthSensorConfig
 
@@ -95,7 +96,8 @@ class FlowerMeasurement:
     x_world_m: np.ndarray
     depth_valid: bool
     depth_m: float                  # z-depth of the centre used (NaN when nothing usable)
-    depth_source: str               # "center", "mask" (depth image) or "size" (apparent-size prior)
+    depth_source: str               # "center", "mask", "sparse" (depth image); "size" (apparent-size prior) or
+    #                                 "ring" (that prior clipped to the depth around the mask): depth-invalid
     position_cov_camera: np.ndarray
     position_cov_world: np.ndarray
     rot_sigma_deg: float
@@ -201,6 +203,16 @@ class EstimatorConfig:
     # a "sparse" depth (DepthConfig.min_pixels_sparse .. min_pixels valid pixels) gets this
     # extra depth sigma (see the calibration note in the README's Table I section)
     sparse_depth_sigma_m: float = 0.01
+    # no depth pixel on the mask (a small, mostly hidden or far flower): the apparent-size
+    # depth is clipped into [median, 90th percentile] of the valid depth within
+    # ring_fallback_px around the mask (source "ring", still depth-invalid, size sigma): the
+    # flower lies behind what hides it (the ring's median is mostly the occluder) and not far
+    # behind the scene around it, while a sliver's apparent size makes it look far too far.
+    # Training plant validation render (60 views, exact masks, all 50 depth-invalid flowers):
+    # mean |z error| 51.9 cm (size alone) -> 12.6 cm at 16 px (4 px: 14.6, 8 px: 14.3; the
+    # ring's median alone 16.5, its p90 alone 14.1). 0: size prior only
+    ring_fallback_px: int = 16
+    ring_fallback_min_pixels: int = 5
 
 
 class Estimator:
@@ -343,10 +355,15 @@ class Estimator:
                 x_cam = uplift(use[i], z, K, "z")
                 valid, src = True, md.source   # its depth sigma needs the facing: below
             else:
-                z = self._depth_from_size(m_roi, K)
+                z, src = self._depth_from_size(m_roi, K), "size"
+                if depth_m is not None and cfg.ring_fallback_px > 0:
+                    ring = ring_depth_range(depth_m, masks[i], boxes[i], K, cfg.ring_fallback_px, cfg.depth,
+                                            cfg.ring_fallback_min_pixels)
+                    if ring is not None:
+                        z, src = float(np.clip(z, *ring)) if np.isfinite(z) else ring[0], "ring"
                 x_cam = uplift(use[i], z, K, "z") if np.isfinite(z) else np.full(3, np.nan)
                 sig_z = cfg.size_rel_sigma * z if np.isfinite(z) else np.inf
-                valid, src = False, "size"
+                valid = False
             npx = float(m_roi.sum())
             rot_sigma = self._rot_sigma * float(np.clip(np.sqrt(2000.0 * px_scale ** 2 / max(npx, 1.0)), 1.0, 3.0))
             R_c, o_src = R_cam[i], "net"

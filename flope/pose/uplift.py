@@ -140,6 +140,33 @@ def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | No
     return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), source)
 
 
+def ring_depth_range(depth_m: np.ndarray, mask: np.ndarray, box_xyxy: np.ndarray, K: np.ndarray, ring_px: int = 16,
+                     config: DepthConfig = DepthConfig(), min_pixels: int = 5) -> tuple[float, float] | None:
+    """(median, 90th percentile) z-depth (metres) of the valid depth pixels within ``ring_px``
+    pixels around a mask, the mask itself excluded (``config``'s sensor range; a ray-length
+    ``config.convention`` is turned into z-depth with ``K``; only the pixel-edge box grown by
+    ``ring_px`` is read). None with fewer than ``min_pixels`` of them or an empty mask.
+
+    For a flower whose own mask has no valid depth (mostly hidden, or too small for the stereo):
+    it lies behind what hides it, which is mostly what the ring's median reads, and not far
+    behind the scene around it."""
+    h, w = mask.shape
+    x0, y0 = int(max(0, np.floor(box_xyxy[0]) - ring_px - 1)), int(max(0, np.floor(box_xyxy[1]) - ring_px - 1))
+    x1, y1 = int(min(w, np.ceil(box_xyxy[2]) + ring_px + 1)), int(min(h, np.ceil(box_xyxy[3]) + ring_px + 1))
+    m = np.ascontiguousarray(mask[y0:y1, x0:x1], np.uint8)
+    if not m.any():
+        return None
+    ring = (cv2.dilate(m, np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)) > 0) & (m == 0)
+    d = np.asarray(depth_m[y0:y1, x0:x1], np.float64)
+    ys, xs = np.nonzero(ring & (d >= config.min_depth_m) & (d <= config.max_depth_m))
+    if len(xs) < min_pixels:
+        return None
+    z = d[ys, xs]
+    if config.convention == "ray":
+        z = z / np.linalg.norm(pixel_rays(np.stack([xs + x0, ys + y0], 1), K), axis=1)
+    return float(np.median(z)), float(np.percentile(z, 90))
+
+
 def point_covariance(uv: np.ndarray, z: float, K: np.ndarray, sigma_px: float, sigma_z: float) -> np.ndarray:
     """3×3 camera-frame covariance of ``x = z K^{-1} ũ`` from independent pixel noise
     ``sigma_px`` (both axes) and z-depth noise ``sigma_z`` (first-order propagation)."""
