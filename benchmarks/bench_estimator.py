@@ -94,7 +94,7 @@ def main() -> None:
     # the two cores overlap detection of frame k+1 with crop/orient/uplift of frame k; against
     # the frame-by-frame loop above (the baseline), same frames, wall clock
     if det_name.startswith("student") and not args.teacher_masks:
-        streamer = Estimator(est.orienter, det.detect, est.config)
+        streamer = Estimator(est.orienter, det, est.config)
         frames = [(v.rgb, v.depth_m, v.K, v.world_from_camera) for v in views]
         for _ in streamer.estimate_stream(frames[: args.warmup]):
             pass
@@ -105,13 +105,23 @@ def main() -> None:
         for v in views:
             est.estimate(v.rgb, v.depth_m, v.K, v.world_from_camera, detections=det.detect(v.rgb))
         wall_seq = time.perf_counter() - t0
+        # two frames detected at once (detect_workers=2: two worker threads, one ORT thread each)
+        for _ in streamer.estimate_stream(frames[: args.warmup], detect_workers=2):
+            pass
+        t0 = time.perf_counter()
+        n_meas2 = [len(r) for r in streamer.estimate_stream(frames, detect_workers=2)]
+        wall2 = time.perf_counter() - t0
         res["fps_stream"] = len(frames) / wall
+        res["fps_stream_2det"] = len(frames) / wall2
         res["fps_sequential_same_run"] = len(frames) / wall_seq
         assert n_meas == [r["flowers"] for r in rows], "streamed results differ from the frame-by-frame ones"
+        assert n_meas2 == n_meas, "results with two detector threads differ from the frame-by-frame ones"
         Path(args.out).write_text(json.dumps(res, indent=2))
-        print(f"streamed (detector one frame ahead on a second thread): {res['fps_stream']:.1f} FPS against "
+        print(f"streamed (detector one frame ahead on a second thread): {res['fps_stream']:.1f} FPS; two frames "
+              f"detected at once (detect_workers=2): {res['fps_stream_2det']:.1f} FPS; against "
               f"{res['fps_sequential_same_run']:.1f} FPS frame by frame right after "
-              f"({res['fps_stream'] / res['fps_sequential_same_run']:.2f}×)")
+              f"({res['fps_stream'] / res['fps_sequential_same_run']:.2f}× / "
+              f"{res['fps_stream_2det'] / res['fps_sequential_same_run']:.2f}×)")
     # baseline in the same run: the uplift stage without the amodal rim centre, same detections
     from dataclasses import replace
 

@@ -48,3 +48,17 @@ def test_committed_student_finds_visible_flowers(frames):
     print(f"large flowers found {found}/{n_big}, precision {tp}/{n_det}")
     assert found >= 0.6 * n_big
     assert tp >= 0.6 * n_det
+
+
+def test_committed_student_on_two_threads_at_once_gives_the_frame_by_frame_detections(frames):
+    from concurrent.futures import ThreadPoolExecutor
+
+    det = FlowerDetector(backend="onnx", threads=1)
+    assert det.thread_safe  # what Estimator.estimate_stream(detect_workers=2) relies on
+    one = [det(fr.rgb) for fr in frames]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        two = list(pool.map(det, [fr.rgb for fr in frames]))
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+        np.testing.assert_array_equal(a.masks, b.masks)
+        np.testing.assert_allclose(a.centers, b.centers)

@@ -180,6 +180,17 @@ def test_streamed_estimates_equal_frame_by_frame_ones():
             np.testing.assert_allclose(mb.x_world_m, ma.x_world_m, atol=1e-12)
             np.testing.assert_allclose(mb.R_world_flower, ma.R_world_flower, atol=1e-12)
         assert {"detect", "detector", "uplift"} <= set(b.timings_ms)
+    # two frames detected at once (a thread-safe detector): the same results, in frame order
+    detector.thread_safe = True
+    seen.clear()
+    two = list(est.estimate_stream(iter(frames), detect_workers=2))
+    assert sorted(seen) == [0, 1, 2, 3, 4] and len(two) == 5
+    for a, b in zip(one, two):
+        for ma, mb in zip(a.measurements, b.measurements):
+            np.testing.assert_allclose(mb.x_world_m, ma.x_world_m, atol=1e-12)
+    detector.thread_safe = False
+    with pytest.raises(ValueError, match="thread_safe"):
+        list(est.estimate_stream(frames, detect_workers=2))
     assert list(est.estimate_stream([])) == []
     with pytest.raises(ValueError, match="needs a detector"):
         list(Estimator(StubOrienter()).estimate_stream(frames))

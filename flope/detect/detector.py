@@ -210,6 +210,7 @@ def export_onnx(weights: str | Path | None = None, out: str | Path | None = None
 # ----------------------------------------------------------------------------- backends
 class _TorchBackend:
     name = "torch"
+    thread_safe = True   # a fused, eval-mode module under inference_mode: no state between calls
 
     def __init__(self, weights: Path, device: str | None, threads: int | None):
         import torch
@@ -230,6 +231,7 @@ class _TorchBackend:
 
 class _OnnxBackend:
     name = "onnx"
+    thread_safe = True   # InferenceSession.run may be called from several threads at once
 
     def __init__(self, weights: Path, device: str | None, threads: int | None, onnx_path: Path | None = None):
         import onnxruntime as ort
@@ -252,6 +254,7 @@ class _OnnxBackend:
 
 class _OpenVinoBackend:
     name = "openvino"
+    thread_safe = False  # the compiled model's call shares one infer request
 
     def __init__(self, weights: Path, device: str | None, threads: int | None):
         try:
@@ -338,6 +341,12 @@ class FlowerDetector:
         self.center_method, self.last_timing = center_method, {}
         self.mask_refine, self.refine_config = bool(mask_refine), refine_config or GuidedRefineConfig()
         return self
+
+    @property
+    def thread_safe(self) -> bool:
+        """Whether ``detect`` may run on several threads at once (the backend says so; the pre-
+        and post-processing keep no state between calls, ``last_timing`` is then one of the calls')."""
+        return bool(getattr(self.backend, "thread_safe", False))
 
     @property
     def backend_name(self) -> str:

@@ -239,18 +239,33 @@ class Estimator:
     def __call__(self, rgb, depth_m, K, world_from_camera, detections=None) -> EstimatorResult:
         return self.estimate(rgb, depth_m, K, world_from_camera, detections)
 
-    def estimate_stream(self, frames: Iterable[tuple], prefetch: int = 1) -> Iterator[EstimatorResult]:
+    def estimate_stream(self, frames: Iterable[tuple], prefetch: int = 1,
+                        detect_workers: int = 1) -> Iterator[EstimatorResult]:
         """P(I, D) over a stream of frames ``(rgb, depth_m, K, world_from_camera)``, results in
-        frame order: the detector runs ``prefetch`` frame(s) ahead on a worker thread while this
-        thread crops, orients and uplifts the previous frame, so on two cores the two halves
-        overlap (the detector's ONNX Runtime and OpenCV release the GIL). The same results as
-        ``estimate`` frame by frame; only the detector runs on the worker (one at a time, so a
-        detector need not be thread-safe). ``timings_ms["detect"]`` is the wait for the
-        detections (0 when they were ready); ``timings_ms["detector"]`` the detector's own time."""
+        frame order: the detector runs ``prefetch`` frame(s) ahead on worker thread(s) while this
+        thread crops, orients and uplifts the previous frame, so on two cores the halves overlap
+        (the detector's ONNX Runtime and OpenCV release the GIL). The same results as
+        ``estimate`` frame by frame; only the detector runs on the workers.
+
+        ``detect_workers`` = 1: one frame is detected at a time, so any detector works.
+        ``detect_workers`` > 1: that many frames are detected at once (``prefetch`` is raised to
+        at least that), which keeps both cores busy when the detector alone takes longer than the
+        rest of a frame: more throughput, ``detect_workers`` frames more latency. It needs a
+        detector that may be called from several threads at once (``detector.thread_safe``:
+        :class:`flope.detect.FlowerDetector` on ONNX Runtime or PyTorch; not OpenVINO).
+        ``timings_ms["detect"]`` is the wait for the detections (0 when they were ready);
+        ``timings_ms["detector"]`` the detector's own time."""
         if self.detector is None:
             raise ValueError("estimate_stream needs a detector (Estimator(orienter, detector, ...))")
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
+        if detect_workers < 1:
+            raise ValueError(f"detect_workers must be >= 1, got {detect_workers}")
+        if detect_workers > 1 and not getattr(self.detector, "thread_safe", False):
+            raise ValueError(f"detect_workers={detect_workers} calls the detector from several threads at once, but "
+                             f"{type(self.detector).__name__} does not declare thread_safe = True (flope's "
+                             "FlowerDetector does on ONNX Runtime and PyTorch); use detect_workers=1")
+        prefetch = max(prefetch, detect_workers)
         from collections import deque
         from concurrent.futures import ThreadPoolExecutor
 
@@ -260,7 +275,7 @@ class Estimator:
             return d, (time.perf_counter() - t0) * 1e3
 
         it = iter(frames)
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="flope-detect") as pool:
+        with ThreadPoolExecutor(max_workers=detect_workers, thread_name_prefix="flope-detect") as pool:
             pending: deque = deque()
 
             def submit() -> None:

@@ -20,7 +20,8 @@
    reported for depth-valid and depth-invalid (apparent-size) flowers separately.
    FPS = frames / (detector + estimator seconds), one frame after the other; for the student
    path also ``fps_stream``: the same frames through ``Estimator.estimate_stream`` (the detector
-   one frame ahead on a worker thread, so both cores work), wall clock; model size = files on disk.
+   one frame ahead on a worker thread, so both cores work) and ``fps_stream_2det`` (two frames
+   detected at once on two worker threads, ``detect_workers=2``), wall clock; model size = files on disk.
 
 Writes ``OUT/table1.json``, ``OUT/table1.md``, ``OUT/hist_translation.png``, ``OUT/hist_rotation.png``.
 """
@@ -196,14 +197,14 @@ def run_path(views, detect: Callable, estimator, cfg: EvalConfig, model_bytes: i
     return _summary(acc, model_bytes, cfg), acc
 
 
-def stream_fps(views, estimator) -> float:
+def stream_fps(views, estimator, detect_workers: int = 1) -> float:
     """Frames per second of ``estimator.estimate_stream`` over ``views`` (wall clock): the
-    detector one frame ahead on a worker thread, the rest on this one (two cores)."""
+    detector ahead on ``detect_workers`` worker thread(s), the rest on this one (two cores)."""
     frames = [(v.rgb, v.depth_m, v.K, v.world_from_camera) for v in views]
-    for _ in estimator.estimate_stream(frames[:2]):  # warm-up
+    for _ in estimator.estimate_stream(frames[:2], detect_workers=detect_workers):  # warm-up
         pass
     t0 = time.perf_counter()
-    n = sum(1 for _ in estimator.estimate_stream(frames))
+    n = sum(1 for _ in estimator.estimate_stream(frames, detect_workers=detect_workers))
     return n / max(time.perf_counter() - t0, 1e-9)
 
 
@@ -253,7 +254,10 @@ def evaluate_table1(scene_or_dataset: str | Path, out_dir: str | Path, cfg: Eval
             fn = lambda view: det.detect(view.rgb)  # noqa: E731
             report["paths"]["student"], accs["student"] = run_path(views, fn, est, cfg, pose_bytes + det_bytes)
             report["student_detector"] = str(det.weights)
-            report["paths"]["student"]["fps_stream"] = stream_fps(views, Estimator(est.orienter, det, est.config))
+            streamer = Estimator(est.orienter, det, est.config)
+            report["paths"]["student"]["fps_stream"] = stream_fps(views, streamer)
+            if det.thread_safe:
+                report["paths"]["student"]["fps_stream_2det"] = stream_fps(views, streamer, detect_workers=2)
     write_json_atomic(out / "table1.json", _jsonable(report))
     md = format_table1(report)
     write_text_atomic(out / "table1.md", md + "\n")
@@ -313,6 +317,7 @@ def format_table1(report: dict) -> str:
         if "trans_err_cm_pose_success" in s else "-", "-")
     row("FPS (this machine, 2 CPU cores; paper: RTX 3090 Ti)", lambda s: _f(s["fps"], "{:.1f}"), "fps", pfmt="{:.2f}")
     row("  streamed: detector one frame ahead on the second core", lambda s: _f(s.get("fps_stream"), "{:.1f}"), "-")
+    row("  streamed: two frames detected at once (detect_workers=2)", lambda s: _f(s.get("fps_stream_2det"), "{:.1f}"), "-")
     row("Model size (MB)", lambda s: _f(s["model_mb"], "{:.1f}"), "model_mb", pfmt="{:.0f}")
     n = {c: P[c]["n_true_flowers"] for c in cols}
     lines.append("")
