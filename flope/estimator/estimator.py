@@ -152,6 +152,10 @@ class EstimatorConfig:
     rot_sigma_deg: float | None = None   # None: from the model's validation metrics (median error)
     orientation: str = "depth+net"       # "net": PoseNet only; "depth+net": petal-plane normal from the depth
     plane_max_planarity: float = 0.2     # λ_min/λ_mid above this: the plane fit is not trusted
+    # sqrt(λ_mid) of the depth points below this: not trusted (a small eroded mask keeps a few mm
+    # of depth points; their axis is still good: training plant validation render, rotation
+    # teacher / student path 11.51 / 17.87° at 2 mm, 11.34 / 17.53° at 1.5 mm, 11.26 / 17.77° at 1 mm)
+    plane_min_extent_m: float = 0.0015
     # the plane is the RANSAC one with most depth points within plane_trim_m, refit on those
     # (fit_petal_plane): a detector mask that spills onto the leaf behind no longer tilts it.
     # Training plant validation render, student path (40 views): facing flips 36 -> 29 of 327,
@@ -384,7 +388,7 @@ class Estimator:
             R_c, o_src = R_cam[i], "net"
             if cfg.orientation == "depth+net" and depth_m is not None and valid and z <= cfg.shape_max_depth_m:
                 pf = fit_petal_plane(depth_m, masks[i], K, cfg.depth, boxes[i], max_planarity=cfg.plane_max_planarity,
-                                     trim_m=cfg.plane_trim_m)
+                                     trim_m=cfg.plane_trim_m, min_extent_m=cfg.plane_min_extent_m)
                 if pf.valid:
                     z_net = R_cam[i][:, 2]
                     if pf.cup_m >= cfg.cup_min_m and pf.cup_sign != 0:
