@@ -230,9 +230,19 @@ def test_tuned_threshold_is_stored_and_used(trained, synthetic_dataset, tmp_path
     assert t["best_conf"] in (0.0005, 0.01, 0.2) and set(t["by_conf"]) == {0.0005, 0.01, 0.2}
     f1 = {c: r["f1"] for c, r in t["by_conf"].items()}
     assert f1[t["best_conf"]] == max(f1.values())
-    set_checkpoint_conf(ckpt, t["best_conf"], "test")
+    # jointly with the NMS IoU: the best pair over the grid, the detector's own thresholds restored
+    det.iou = 0.55
+    tj = tune_confidence(synthetic_dataset, det, confs=(0.0005, 0.01, 0.2), ious=(0.3, 0.7))
+    assert set(tj["by_iou"]) == {0.3, 0.7} and tj["best_iou"] in (0.3, 0.7)
+    f1j = {(i, c): r["f1"] for i, by in tj["by_iou"].items() for c, r in by.items()}
+    assert f1j[(tj["best_iou"], tj["best_conf"])] == max(f1j.values()) and tj["by_conf"] == tj["by_iou"][tj["best_iou"]]
+    assert det.iou == 0.55 and det.conf == 0.25
+    assert FlowerDetector(ckpt, backend="torch", imgsz=96).iou == 0.6  # nothing stored yet
+    set_checkpoint_conf(ckpt, t["best_conf"], "test", iou=0.35)
     assert FlowerDetector(ckpt, backend="torch", imgsz=96).conf == t["best_conf"]
-    assert FlowerDetector(ckpt, backend="torch", imgsz=96, conf=0.5).conf == 0.5  # explicit wins
+    assert FlowerDetector(ckpt, backend="torch", imgsz=96).iou == 0.35
+    assert FlowerDetector(ckpt, backend="torch", imgsz=96, conf=0.5, iou=0.7).conf == 0.5  # explicit wins
+    assert FlowerDetector(ckpt, backend="torch", imgsz=96, iou=0.7).iou == 0.7
     assert load_checkpoint(ckpt)["meta"]["conf_chosen_by"] == "test"
 
 

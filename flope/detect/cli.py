@@ -16,6 +16,8 @@ from ..errors import FlopeError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Flower detection: teacher labels, student training, evaluation.")
 console = Console(stderr=True)
+# NMS IoU thresholds --tune-conf tries (with each score threshold of tune_confidence)
+TUNE_IOUS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
 
 def _fail(e: Exception) -> None:
@@ -97,7 +99,7 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
                   json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
                   mask_refine: bool = typer.Option(True, "--mask-refine/--raw-masks", help="Refine the student's masks with the guided filter (default) or keep the network's."),
                   compare_raw: bool = typer.Option(False, "--compare-raw", help="Also evaluate the student with its raw network masks (same run)."),
-                  tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's score threshold by detection F1 on DATASET (a validation render of the TRAINING plant) and store it in the checkpoint.")) -> None:
+                  tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's score and NMS IoU thresholds by detection F1 on DATASET (a validation render of the TRAINING plant) and store them in the checkpoint.")) -> None:
     """Teacher(s) and student side by side on a held-out dataset: table + JSON."""
     from ..io_utils import write_text_atomic
     from .detector import FlowerDetector
@@ -110,12 +112,14 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
             from .evaluate import set_checkpoint_conf, tune_confidence
 
             rule = VisibilityRule(min_visib_fract=min_visib, min_px=min_px)
-            t = tune_confidence(dataset, det, rule=rule, success_px=success_px, max_views=max_views)
-            for c, r in t["by_conf"].items():
-                print(f"conf {c:.2f}: success {r['success_rate']:.1%}  precision {r['precision']:.1%}  F1 {r['f1']:.3f}  "
-                      f"error {r['detection_error_px']:.2f} px")
-            set_checkpoint_conf(det.weights, t["best_conf"], f"flope eval detector {dataset} --tune-conf (F1 over {t['views']} views)")
-            console.print(f"best conf {t['best_conf']:.2f}: stored in {det.weights}")
+            t = tune_confidence(dataset, det, ious=TUNE_IOUS, rule=rule, success_px=success_px, max_views=max_views)
+            for iou, by in t["by_iou"].items():
+                for c, r in by.items():
+                    print(f"NMS IoU {iou:.2f}  conf {c:.2f}: success {r['success_rate']:.1%}  precision {r['precision']:.1%}  "
+                          f"F1 {r['f1']:.3f}  error {r['detection_error_px']:.2f} px")
+            set_checkpoint_conf(det.weights, t["best_conf"], f"flope eval detector {dataset} --tune-conf (F1 over {t['views']} views)",
+                                iou=t["best_iou"])
+            console.print(f"best conf {t['best_conf']:.2f}, NMS IoU {t['best_iou']:.2f}: stored in {det.weights}")
             return
         models = {}
         for t in teacher:

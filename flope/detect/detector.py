@@ -298,8 +298,9 @@ class FlowerDetector:
     ``weights``: flope detector checkpoint (default: the committed student). ``backend``:
     ``"torch"``, ``"onnx"`` (ONNX Runtime; exported on first use) or ``"openvino"``.
     ``imgsz``: long side of the network input (default: the training imgsz in the checkpoint).
-    ``conf``, ``iou``, ``max_det``: score threshold (default: the checkpoint's ``meta["conf"]``,
-    chosen on a validation render of the training plant, else 0.25), NMS IoU, cap on detections.
+    ``conf``, ``iou``, ``max_det``: score threshold and NMS IoU threshold (default: the
+    checkpoint's ``meta["conf"]`` / ``meta["iou"]``, chosen on a validation render of the training
+    plant, else 0.25 / 0.6), cap on detections.
     ``center_method``: how the 2D centre is taken from each mask (:mod:`flope.detect.centers`).
     ``device``: None picks CUDA when available. ``threads``: CPU threads (None: library default).
     ``mask_refine``: refine each mask on the image's colour edges with the guided filter
@@ -308,8 +309,8 @@ class FlowerDetector:
     """
 
     def __init__(self, weights: str | Path | None = None, backend: str = "onnx", imgsz: int | None = None,
-                 conf: float | None = None, iou: float = 0.6, max_det: int = 100, center_method: str = DEFAULT_CENTER_METHOD,
-                 device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None,
+                 conf: float | None = None, iou: float | None = None, max_det: int = 100,
+                 center_method: str = DEFAULT_CENTER_METHOD, device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None,
                  mask_refine: bool = True, refine_config: GuidedRefineConfig | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -323,6 +324,7 @@ class FlowerDetector:
         meta = getattr(self.backend, "meta", {}) or {}
         self.imgsz = int(imgsz or meta.get("imgsz", 640))
         conf = conf if conf is not None else meta.get("conf", 0.25)
+        iou = iou if iou is not None else meta.get("iou", 0.6)
         self.conf, self.iou, self.max_det = float(conf), float(iou), int(max_det)
         self.center_method = center_method
         self.mask_refine = bool(mask_refine)

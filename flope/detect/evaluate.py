@@ -306,45 +306,59 @@ def dumps(report: dict) -> str:
     return json.dumps(report, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
 
 
-def tune_confidence(dataset, detector, confs=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5), rule: VisibilityRule = VisibilityRule(),
-                    success_px: float = 20.0, max_views: int | None = None) -> dict:
-    """The student's score threshold by detection F1 (success rate × precision) on ``dataset``
-    (use a validation render of the *training* plant, never the held-out test plant). The
-    detector runs once per view at the lowest threshold; each threshold filters those
-    detections. Returns ``{"best_conf", "by_conf": {conf: {success_rate, precision, f1}}}``."""
+def tune_confidence(dataset, detector, confs=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5), ious=None,
+                    rule: VisibilityRule = VisibilityRule(), success_px: float = 20.0,
+                    max_views: int | None = None) -> dict:
+    """The student's score threshold (and, with ``ious``, its NMS IoU threshold) by detection
+    F1 (harmonic mean of success rate and precision) on ``dataset`` (use a validation render of
+    the *training* plant, never the held-out test plant). Per NMS IoU the detector runs once
+    per view at the lowest score threshold; each score threshold filters those detections.
+    ``ious`` None: the detector's own NMS IoU only. Returns ``{"best_conf", "best_iou",
+    "by_conf": {conf: {success_rate, precision, f1, detection_error_px}} (at best_iou),
+    "by_iou": {iou: by_conf}}``."""
     confs = sorted(float(c) for c in confs)
-    old = detector.conf
-    detector.conf = confs[0]
-    cache: dict = {}
-
-    def raw(v):
-        if v.im_id not in cache:
-            cache[v.im_id] = detector.detect(v.rgb)
-        return cache[v.im_id]
-
-    models = {f"{c:.3f}": (lambda v, c=c: raw(v).select(np.flatnonzero(np.asarray(raw(v).scores) > c))) for c in confs}
+    ious = [float(detector.iou)] if ious is None else sorted(float(i) for i in ious)
+    old_conf, old_iou = detector.conf, detector.iou
+    by_iou, views, root = {}, None, None
     try:
-        rep = evaluate_detectors(dataset, models, rule=rule, success_px=success_px, max_views=max_views)
+        for iou in ious:
+            detector.conf, detector.iou = confs[0], iou
+            cache: dict = {}
+
+            def raw(v, cache=cache):
+                if v.im_id not in cache:
+                    cache[v.im_id] = detector.detect(v.rgb)
+                return cache[v.im_id]
+
+            models = {f"{c:.3f}": (lambda v, c=c, raw=raw: raw(v).select(np.flatnonzero(np.asarray(raw(v).scores) > c)))
+                      for c in confs}
+            rep = evaluate_detectors(dataset, models, rule=rule, success_px=success_px, max_views=max_views)
+            views, root = rep["views"], rep["dataset"]
+            by = {}
+            for c in confs:
+                m = rep["models"][f"{c:.3f}"]
+                sr, p = float(m["success_rate"]), float(m["precision"]) if np.isfinite(m["precision"]) else 0.0
+                by[c] = {"success_rate": sr, "precision": p, "f1": 2 * sr * p / (sr + p) if sr + p > 0 else 0.0,
+                         "detection_error_px": m["detection_error_px"]}
+            by_iou[iou] = by
     finally:
-        detector.conf = old
-    by = {}
-    for c in confs:
-        m = rep["models"][f"{c:.3f}"]
-        s, p = float(m["success_rate"]), float(m["precision"]) if np.isfinite(m["precision"]) else 0.0
-        by[c] = {"success_rate": s, "precision": p, "f1": 2 * s * p / (s + p) if s + p > 0 else 0.0,
-                 "detection_error_px": m["detection_error_px"]}
-    best = max(confs, key=lambda c: by[c]["f1"])
-    return {"best_conf": best, "by_conf": by, "dataset": rep["dataset"], "views": rep["views"]}
+        detector.conf, detector.iou = old_conf, old_iou
+    best_iou, best = max(((i, c) for i in ious for c in confs), key=lambda ic: by_iou[ic[0]][ic[1]]["f1"])
+    return {"best_conf": best, "best_iou": best_iou, "by_conf": by_iou[best_iou], "by_iou": by_iou,
+            "dataset": root, "views": views}
 
 
-def set_checkpoint_conf(path, conf: float, how: str) -> None:
-    """Store the score threshold ``conf`` (and how it was chosen) in a flope detector checkpoint's meta."""
+def set_checkpoint_conf(path, conf: float, how: str, iou: float | None = None) -> None:
+    """Store the score threshold ``conf`` (with ``iou``: also the NMS IoU threshold) and how it
+    was chosen in a flope detector checkpoint's meta (atomic rewrite of ``path``)."""
     import torch
 
     from ..io_utils import atomic_path
 
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     ckpt["meta"]["conf"] = float(conf)
+    if iou is not None:
+        ckpt["meta"]["iou"] = float(iou)
     ckpt["meta"]["conf_chosen_by"] = str(how)
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(ckpt, tmp)
