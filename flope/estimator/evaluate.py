@@ -17,7 +17,8 @@
    world positions (cm); rotation error = angle between facing directions (°); pose success =
    detection success and translation < 8 cm and rotation < 60°. Means and medians are over
    successful detections (the authors' code), rates over true flowers. Translation is also
-   reported for depth-valid and depth-invalid (apparent-size) flowers separately.
+   reported for depth-valid and depth-invalid flowers (apparent size, clipped to the depth
+   around the mask) separately.
    FPS = frames / (detector + estimator seconds), one frame after the other; for the student
    path also ``fps_stream``: the same frames through ``Estimator.estimate_stream`` (the detector
    one frame ahead on a worker thread, so both cores work) and ``fps_stream_2det`` (two frames
