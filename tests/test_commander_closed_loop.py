@@ -16,7 +16,20 @@ def plant():
     return make_default_plant(0)
 
 
-def test_closed_loop_pollinates_embedded_plant(plant, tmp_path):
+@pytest.fixture
+def one_render_thread():
+    """The renderer on one numba thread: its parallel tiles sum in a fixed order, so the run is
+    the same on every machine (with two threads the float order, and with it which of the
+    2-4 attempts of a short run succeed, changed from run to run: one CI run made 1 of 4)."""
+    import numba
+
+    n = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(n)
+
+
+def test_closed_loop_pollinates_embedded_plant(plant, tmp_path, one_render_thread):
     # flowers sway; arm-flower contact (optional realism) is off so the test checks the loop
     world = SimWorld(plant, WorldConfig(width=256, height=144, displacement=False), seed=0)
     arms = make_robot("ur5")
@@ -30,9 +43,8 @@ def test_closed_loop_pollinates_embedded_plant(plant, tmp_path):
     m = run_metrics(summary, reach)
     assert summary["frames"] <= 70
     assert m["successes"] >= 1, summary["attempts"]
-    # 70 frames give only 2-4 attempts, so the rate is coarse (one miss in three is 33 %; the
-    # float order of the renderer's threads changes which run this is): what this asserts is
-    # that the loop mostly works; its real rate is benchmarked (flope pollinate: 96 %)
+    # 70 frames give only 2-4 attempts, so the rate is coarse (one miss in three is 33 %): what
+    # this asserts is that the loop mostly works; its real rate is benchmarked (flope pollinate: 96 %)
     assert m["success_rate"] >= 30.0, summary["attempts"]
     # every success is honest: the tip within the stated distance of the TRUE centre
     for a in summary["attempts"]:
