@@ -358,6 +358,12 @@ class FlowerDetector:
         return self.detect(rgb)
 
     def detect(self, rgb: np.ndarray) -> Detections:
+        return self.detect_nms_variants(rgb, (self.iou,))[0]
+
+    def detect_nms_variants(self, rgb: np.ndarray, ious) -> list[Detections]:
+        """``detect(rgb)`` once per NMS IoU threshold in ``ious``, from one run of the network
+        (the network and the score filter do not depend on the NMS threshold): for tuning it.
+        ``last_timing`` holds the network's time and the summed post-processing of all variants."""
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
@@ -366,14 +372,18 @@ class FlowerDetector:
         t1 = time.perf_counter()
         pred, proto = self.backend(x)
         t2 = time.perf_counter()
-        det = self.postprocess(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad)
-        t3 = time.perf_counter()
-        if self.mask_refine and len(det):
-            det = self.refine(rgb, det, copy=False)
-        t4 = time.perf_counter()
-        self.last_timing = {"pre_ms": (t1 - t0) * 1e3, "net_ms": (t2 - t1) * 1e3, "post_ms": (t3 - t2) * 1e3,
-                            "refine_ms": (t4 - t3) * 1e3}
-        return det
+        out, t_post, t_refine = [], 0.0, 0.0
+        for iou in ious:
+            t3 = time.perf_counter()
+            det = self.postprocess(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad, iou=iou)
+            t4 = time.perf_counter()
+            if self.mask_refine and len(det):
+                det = self.refine(rgb, det, copy=False)
+            t_post, t_refine = t_post + (t4 - t3), t_refine + (time.perf_counter() - t4)
+            out.append(det)
+        self.last_timing = {"pre_ms": (t1 - t0) * 1e3, "net_ms": (t2 - t1) * 1e3, "post_ms": t_post * 1e3,
+                            "refine_ms": t_refine * 1e3}
+        return out
 
     def refine(self, rgb: np.ndarray, det: Detections, copy: bool = True) -> Detections:
         """``det``'s masks refined on ``rgb``'s colour edges (:func:`refine_mask_window`) and kept
@@ -398,8 +408,9 @@ class FlowerDetector:
         return Detections(det.boxes, det.scores, centers, masks, det.image_size)
 
     def postprocess(self, pred: np.ndarray, proto: np.ndarray, image_hw: tuple[int, int], input_hw: tuple[int, int],
-                    pad: tuple[float, float]) -> Detections:
-        """Network outputs of one image -> :class:`Detections` in original pixels."""
+                    pad: tuple[float, float], iou: float | None = None) -> Detections:
+        """Network outputs of one image -> :class:`Detections` in original pixels (NMS at ``iou``,
+        default ``self.iou``)."""
         h, w = image_hw
         nm = proto.shape[0]
         p = pred.T  # (A, 4 + nc + nm)
@@ -413,7 +424,7 @@ class FlowerDetector:
         if len(p) > MAX_NMS:  # keep the best candidates only (as Ultralytics' max_nms)
             top = np.argpartition(-scores, MAX_NMS)[:MAX_NMS]
             p, scores = p[top], scores[top]
-        k = fast_nms(p[:, :4], scores, self.iou)[: self.max_det]
+        k = fast_nms(p[:, :4], scores, self.iou if iou is None else float(iou))[: self.max_det]
         p, scores = p[k], scores[k]
         # letterbox inverse: x_orig = (x_in - pad) * (w / new_w) -- per-axis, from the resized size
         _, (nh, nw), _ = letterbox_shape(h, w, self.imgsz)

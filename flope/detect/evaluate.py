@@ -311,41 +311,44 @@ def tune_confidence(dataset, detector, confs=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0
                     max_views: int | None = None) -> dict:
     """The student's score threshold (and, with ``ious``, its NMS IoU threshold) by detection
     F1 (harmonic mean of success rate and precision) on ``dataset`` (use a validation render of
-    the *training* plant, never the held-out test plant). Per NMS IoU the detector runs once
-    per view at the lowest score threshold; each score threshold filters those detections.
+    the *training* plant, never the held-out test plant). The network runs once per view at the
+    lowest score threshold (:meth:`FlowerDetector.detect_nms_variants`), NMS at each IoU
+    threshold, and each score threshold filters those detections.
     ``ious`` None: the detector's own NMS IoU only. Returns ``{"best_conf", "best_iou",
     "by_conf": {conf: {success_rate, precision, f1, detection_error_px}} (at best_iou),
     "by_iou": {iou: by_conf}}``."""
     confs = sorted(float(c) for c in confs)
     ious = [float(detector.iou)] if ious is None else sorted(float(i) for i in ious)
-    old_conf, old_iou = detector.conf, detector.iou
-    by_iou, views, root = {}, None, None
+    old_conf = detector.conf
+    detector.conf = confs[0]
+    cache: dict = {}
+
+    def raw(v, k):  # the network once per view, then NMS at each IoU threshold
+        if v.im_id not in cache:
+            cache.clear()   # one view at a time: evaluate_detectors runs every model on a view in turn
+            cache[v.im_id] = detector.detect_nms_variants(v.rgb, ious)
+        return cache[v.im_id][k]
+
+    def above(v, k, c):
+        d = raw(v, k)
+        return d.select(np.flatnonzero(np.asarray(d.scores) > c))
+
+    models = {f"{iou:.3f}/{c:.3f}": (lambda v, k=k, c=c: above(v, k, c)) for k, iou in enumerate(ious) for c in confs}
     try:
-        for iou in ious:
-            detector.conf, detector.iou = confs[0], iou
-            cache: dict = {}
-
-            def raw(v, cache=cache):
-                if v.im_id not in cache:
-                    cache[v.im_id] = detector.detect(v.rgb)
-                return cache[v.im_id]
-
-            models = {f"{c:.3f}": (lambda v, c=c, raw=raw: raw(v).select(np.flatnonzero(np.asarray(raw(v).scores) > c)))
-                      for c in confs}
-            rep = evaluate_detectors(dataset, models, rule=rule, success_px=success_px, max_views=max_views)
-            views, root = rep["views"], rep["dataset"]
-            by = {}
-            for c in confs:
-                m = rep["models"][f"{c:.3f}"]
-                sr, p = float(m["success_rate"]), float(m["precision"]) if np.isfinite(m["precision"]) else 0.0
-                by[c] = {"success_rate": sr, "precision": p, "f1": 2 * sr * p / (sr + p) if sr + p > 0 else 0.0,
-                         "detection_error_px": m["detection_error_px"]}
-            by_iou[iou] = by
+        rep = evaluate_detectors(dataset, models, rule=rule, success_px=success_px, max_views=max_views)
     finally:
-        detector.conf, detector.iou = old_conf, old_iou
+        detector.conf = old_conf
+    by_iou = {}
+    for iou in ious:
+        by = by_iou[iou] = {}
+        for c in confs:
+            m = rep["models"][f"{iou:.3f}/{c:.3f}"]
+            sr, p = float(m["success_rate"]), float(m["precision"]) if np.isfinite(m["precision"]) else 0.0
+            by[c] = {"success_rate": sr, "precision": p, "f1": 2 * sr * p / (sr + p) if sr + p > 0 else 0.0,
+                     "detection_error_px": m["detection_error_px"]}
     best_iou, best = max(((i, c) for i in ious for c in confs), key=lambda ic: by_iou[ic[0]][ic[1]]["f1"])
     return {"best_conf": best, "best_iou": best_iou, "by_conf": by_iou[best_iou], "by_iou": by_iou,
-            "dataset": root, "views": views}
+            "dataset": rep["dataset"], "views": rep["views"]}
 
 
 def set_checkpoint_conf(path, conf: float, how: str, iou: float | None = None) -> None:
