@@ -96,21 +96,22 @@ def main() -> None:
     if det_name.startswith("student") and not args.teacher_masks:
         streamer = Estimator(est.orienter, det, est.config)
         frames = [(v.rgb, v.depth_m, v.K, v.world_from_camera) for v in views]
-        for _ in streamer.estimate_stream(frames[: args.warmup]):
-            pass
-        t0 = time.perf_counter()
-        n_meas = [len(r) for r in streamer.estimate_stream(frames)]
-        wall = time.perf_counter() - t0
+
+        def timed_stream(workers: int) -> tuple[float, list[int]]:
+            """Wall seconds and flowers per frame of one streamed pass (after a warm-up)."""
+            for _ in streamer.estimate_stream(frames[: args.warmup], detect_workers=workers):
+                pass
+            t0 = time.perf_counter()
+            n = [len(r) for r in streamer.estimate_stream(frames, detect_workers=workers)]
+            return time.perf_counter() - t0, n
+
+        wall, n_meas = timed_stream(1)
         t0 = time.perf_counter()
         for v in views:
             est.estimate(v.rgb, v.depth_m, v.K, v.world_from_camera, detections=det.detect(v.rgb))
         wall_seq = time.perf_counter() - t0
         # two frames detected at once (detect_workers=2: two worker threads, one ORT thread each)
-        for _ in streamer.estimate_stream(frames[: args.warmup], detect_workers=2):
-            pass
-        t0 = time.perf_counter()
-        n_meas2 = [len(r) for r in streamer.estimate_stream(frames, detect_workers=2)]
-        wall2 = time.perf_counter() - t0
+        wall2, n_meas2 = timed_stream(2)
         res["fps_stream"] = len(frames) / wall
         res["fps_stream_2det"] = len(frames) / wall2
         res["fps_sequential_same_run"] = len(frames) / wall_seq
