@@ -53,8 +53,8 @@ import numpy as np
 from ..geometry.rotations import project_to_so3
 from ..pose.crops import crop_point_to_image, extract_crops
 from ..pose.infer import DEFAULT_MODEL, Orienter
-from ..pose.uplift import (DepthConfig, camera_to_world, fit_petal_plane, fit_rim_circle, mask_depth, pixel_rays,
-                           point_covariance, ring_depth_range, uplift)
+from ..pose.uplift import (DepthConfig, box_window, camera_to_world, fit_petal_plane, fit_rim_circle, mask_depth,
+                           pixel_rays, point_covariance, ring_depth_range, uplift)
 from ..refine.measurement import RangeBiasModel
 from ..views.depth_sensor import DepthSensorConfig
 
@@ -351,8 +351,7 @@ class Estimator:
         sensor = cfg.sensor.scaled_to(w)
         out = []
         for i in range(n):
-            bx0, by0 = int(max(0, np.floor(boxes[i, 0]) - 1)), int(max(0, np.floor(boxes[i, 1]) - 1))
-            bx1, by1 = int(min(w, np.ceil(boxes[i, 2]) + 1)), int(min(h, np.ceil(boxes[i, 3]) + 1))
+            bx0, by0, bx1, by1 = box_window(boxes[i], h, w)
             m_roi = masks[i][by0:by1, bx0:bx1]
             c_src = cfg.center_source
             md = mask_depth(depth_m, masks[i], use[i], cfg.depth, boxes[i]) if depth_m is not None else None

@@ -54,6 +54,13 @@ def camera_to_world(world_from_camera: np.ndarray, p_camera: np.ndarray) -> np.n
     return np.asarray(p_camera, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
+def box_window(box_xyxy, height: int, width: int, pad: int = 1) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the pixel columns ``x0:x1`` and rows ``y0:y1`` a pixel-edge box
+    touches, grown by ``pad`` pixels on every side and clipped to a ``height`` × ``width`` image."""
+    return (int(max(0, np.floor(box_xyxy[0]) - pad)), int(max(0, np.floor(box_xyxy[1]) - pad)),
+            int(min(width, np.ceil(box_xyxy[2]) + pad)), int(min(height, np.ceil(box_xyxy[3]) + pad)))
+
+
 @dataclass
 class MaskDepth:
     """A flower's depth from its mask: ``depth_m`` (NaN when invalid), ``valid``, ``n_valid``
@@ -91,8 +98,7 @@ def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | No
     h, w = mask.shape
     ox = oy = 0
     if box_xyxy is not None:
-        bx0, by0 = int(max(0, np.floor(box_xyxy[0]) - 1)), int(max(0, np.floor(box_xyxy[1]) - 1))
-        bx1, by1 = int(min(w, np.ceil(box_xyxy[2]) + 1)), int(min(h, np.ceil(box_xyxy[3]) + 1))
+        bx0, by0, bx1, by1 = box_window(box_xyxy, h, w)
         mask, depth_m, ox, oy = mask[by0:by1, bx0:bx1], depth_m[by0:by1, bx0:bx1], bx0, by0
         if center_uv is not None:
             center_uv = np.asarray(center_uv, np.float64) - [ox, oy]
@@ -151,8 +157,7 @@ def ring_depth_range(depth_m: np.ndarray, mask: np.ndarray, box_xyxy: np.ndarray
     it lies behind what hides it, which is mostly what the ring's median reads, and not far
     behind the scene around it."""
     h, w = mask.shape
-    x0, y0 = int(max(0, np.floor(box_xyxy[0]) - ring_px - 1)), int(max(0, np.floor(box_xyxy[1]) - ring_px - 1))
-    x1, y1 = int(min(w, np.ceil(box_xyxy[2]) + ring_px + 1)), int(min(h, np.ceil(box_xyxy[3]) + ring_px + 1))
+    x0, y0, x1, y1 = box_window(box_xyxy, h, w, ring_px + 1)
     m = np.ascontiguousarray(mask[y0:y1, x0:x1], np.uint8)
     if not m.any():
         return None
@@ -215,8 +220,7 @@ def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config
     h, w = mask.shape
     ox = oy = 0
     if box_xyxy is not None:
-        ox, oy = int(max(0, np.floor(box_xyxy[0]) - 1)), int(max(0, np.floor(box_xyxy[1]) - 1))
-        x1, y1 = int(min(w, np.ceil(box_xyxy[2]) + 1)), int(min(h, np.ceil(box_xyxy[3]) + 1))
+        ox, oy, x1, y1 = box_window(box_xyxy, h, w)
         mask, depth_m = mask[oy:y1, ox:x1], depth_m[oy:y1, ox:x1]
     bad = PlaneFit(np.array([0.0, 0.0, -1.0]), float("nan"), 0.0, 0, False)
     m = mask.astype(np.uint8)
@@ -320,8 +324,7 @@ def fit_rim_circle(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config:
     H, W = mask.shape
     pad = ring_px + 2
     if box_xyxy is not None:
-        x0, y0 = int(max(0, np.floor(box_xyxy[0]) - pad)), int(max(0, np.floor(box_xyxy[1]) - pad))
-        x1, y1 = int(min(W, np.ceil(box_xyxy[2]) + pad)), int(min(H, np.ceil(box_xyxy[3]) + pad))
+        x0, y0, x1, y1 = box_window(box_xyxy, H, W, pad)
     else:
         x0, y0, x1, y1 = 0, 0, W, H
     m = np.ascontiguousarray(mask[y0:y1, x0:x1], np.uint8)
