@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import socket
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -74,17 +75,28 @@ def test_annotate_in_headless_chromium(tmp_path):
                           and np.linalg.norm(f.position_world - s.selected.position_world) > 0.03)
             client = next(iter(app.server.get_clients().values()))
             cam = client.camera
+            echoed = []
+            cam.on_update(lambda _: echoed.append(time.time()))
+            t_set = time.time()
             cam.position = tuple(target.position_world + 0.25 * target.facing_world)
             cam.look_at = tuple(target.position_world + 0.001 * target.R_world_flower[:, 0])
-            wait_until(lambda: np.allclose(client.camera.look_at, cam.look_at), what="camera update")
-            page.wait_for_timeout(1500)
-            xy = project(client.camera, target.position_world + 0.006 * target.R_world_flower[:, 1], 1280, 800)
-            assert xy is not None
+            # the browser has moved its camera when it reports it back after the change
+            wait_until(lambda: any(t > t_set for t in echoed), what="the browser to report the moved camera")
+            page.wait_for_timeout(1000)
             n_before = len(s.flowers)
-            page.keyboard.down("Shift")
-            page.mouse.click(*xy)
-            page.keyboard.up("Shift")
-            wait_until(lambda: len(s.flowers) == n_before + 1, what="shift-click to add a flower")
+            for attempt in range(4):  # a slow machine may not have drawn the new view at the first click
+                xy = project(client.camera, target.position_world + 0.006 * target.R_world_flower[:, 1], 1280, 800)
+                assert xy is not None
+                page.keyboard.down("Shift")
+                page.mouse.click(*xy)
+                page.keyboard.up("Shift")
+                try:
+                    wait_until(lambda: len(s.flowers) == n_before + 1, timeout=8.0, what="shift-click to add a flower")
+                    break
+                except TimeoutError:
+                    if attempt == 3:
+                        raise TimeoutError(f"shift-click added no flower in 4 tries; last message: {s.message!r}")
+                    page.wait_for_timeout(1500)
             added = s.flowers[max(s.flowers)]
             assert np.linalg.norm(added.position_world - target.position_world) < 0.01
 
