@@ -150,6 +150,22 @@ def main() -> None:
         Path(args.out).write_text(json.dumps(res, indent=2))
         print(f"detect with / without the mask refinement (interleaved, same frames): {np.mean(t_ref):.1f} / "
               f"{np.mean(t_raw):.1f} ms ({np.mean(t_ref) / max(np.mean(t_raw), 1e-9):.2f}×)")
+        if det.verifier is not None:   # and without the second-stage verifier (the student's own threshold)
+            alone = FlowerDetector(args.detector, backend="onnx", threads=args.threads, verifier=None)
+            alone.detect(views[0].rgb)
+            t_ver, t_alone = [], []
+            for v in views:
+                t0 = time.perf_counter()
+                det.detect(v.rgb)
+                t1 = time.perf_counter()
+                alone.detect(v.rgb)
+                t_ver.append((t1 - t0) * 1e3)
+                t_alone.append((time.perf_counter() - t1) * 1e3)
+            res["detect_ms_interleaved"].update({"with_verifier": float(np.mean(t_ver)),
+                                                 "without_verifier": float(np.mean(t_alone))})
+            Path(args.out).write_text(json.dumps(res, indent=2))
+            print(f"detect with / without the verifier (interleaved, same frames): {np.mean(t_ver):.1f} / "
+                  f"{np.mean(t_alone):.1f} ms ({np.mean(t_ver) / max(np.mean(t_alone), 1e-9):.2f}×)")
 
 
 if __name__ == "__main__":

@@ -41,6 +41,7 @@ def _mount() -> None:
     from .detect import cli as detect_cli
 
     train_app.command("detector")(detect_cli.train_detector)
+    train_app.command("verifier")(detect_cli.train_verifier)
     eval_app.command("detector")(detect_cli.eval_detector)
     from .estimator import cli as estimator_cli
     from .pose import cli as pose_cli

@@ -84,6 +84,65 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
         console.print(f"copied to {DEFAULT_WEIGHTS}")
 
 
+@app.command("train-verifier")
+def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP dataset (renders the student was trained on)."),
+                   val: Path = typer.Option(..., help="Validation BOP dataset of the TRAINING plant: picks the threshold."),
+                   extra: list[Path] = typer.Option([], "--extra", help="More training BOP datasets. Repeatable."),
+                   out: Path = typer.Option(Path("runs/verifier/verifier.pt"), help="Verifier checkpoint to write."),
+                   weights: Optional[Path] = typer.Option(None, help="Student checkpoint whose candidates are verified (default: the committed student)."),
+                   max_views: Optional[int] = typer.Option(None, help="Views used of each training dataset (default: all)."),
+                   epochs: int = typer.Option(12), seed: int = typer.Option(0),
+                   candidate_conf: float = typer.Option(0.02, help="Student score above which candidates are verified."),
+                   threads: int = typer.Option(2), commit: bool = typer.Option(False, "--commit", help="Also copy to the committed verifier path."),
+                   overwrite: bool = typer.Option(False, help="Replace an existing OUT.")) -> None:
+    """Train the second-stage verifier on the student's own candidates (flope.detect.verify)."""
+    import shutil
+    import time
+
+    from rich.progress import Progress
+
+    from .detector import FlowerDetector, _file_hash
+    from .verify import (FlowerVerifier, VerifierConfig, build_verifier_samples, default_verifier_path, save_verifier,
+                         train_verifier as train, tune_threshold)
+
+    if out.exists() and not overwrite:
+        _fail(FlopeError(f"{out} exists (pass --overwrite to replace it)"))
+    cmd = "flope " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        det = FlowerDetector(weights, backend="onnx", threads=threads, verifier=None)
+        cfg = VerifierConfig(candidate_conf=candidate_conf)
+        t0 = time.perf_counter()
+        sets = [dataset, *extra]
+        from ._util import open_dataset
+        total = sum(min(len(open_dataset(d)), max_views or 10 ** 9) for d in sets)
+        with Progress(console=console) as bar:
+            task = bar.add_task("student candidates", total=total)
+            samples = build_verifier_samples(sets, det, cfg, max_views=max_views, progress=lambda: bar.advance(task))
+        console.print(f"{len(samples['Y'])} candidates, {samples['Y'].mean():.1%} successful")
+        net = train(samples, cfg, epochs=epochs, seed=seed, threads=threads, log=console.print)
+        ver = FlowerVerifier(net, cfg)
+        with Progress(console=console) as bar:
+            task = bar.add_task("threshold on validation", total=len(open_dataset(val)))
+            t = tune_threshold(val, det, ver, progress=lambda: bar.advance(task))
+        for th, r in t["by_threshold"].items():
+            print(f"threshold {th:.2f}: success {r['success_rate']:.1%}  precision {r['precision']:.1%}  F1 {r['f1']:.3f}")
+        so = t["student_only"]
+        print(f"student alone (score > {det.conf:.2f}): success {so['success_rate']:.1%}  precision {so['precision']:.1%}  F1 {so['f1']:.3f}")
+        cfg.threshold = float(t["best_threshold"])
+        meta = {"detector_file_hash": _file_hash(det.weights), "detector": str(det.weights.name), "command": cmd,
+                "samples": int(len(samples["Y"])), "positive_fraction": float(samples["Y"].mean()), "epochs": epochs,
+                "threshold_chosen_by": f"detection F1 on {val} ({t['views']} views)", "validation": t,
+                "train_seconds": round(time.perf_counter() - t0, 1)}
+        save_verifier(net, cfg, out, meta)
+    except FlopeError as e:
+        _fail(e)
+    console.print(f"threshold {cfg.threshold:.2f}; wrote {out}")
+    if commit:
+        dst = default_verifier_path()
+        shutil.copyfile(out, dst)
+        console.print(f"copied to {dst}")
+
+
 @app.command("eval")
 def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset."),
                   weights: Optional[Path] = typer.Option(None, help="Student checkpoint (default: the committed student)."),
@@ -99,7 +158,9 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
                   json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
                   mask_refine: bool = typer.Option(True, "--mask-refine/--raw-masks", help="Refine the student's masks with the guided filter (default) or keep the network's."),
                   compare_raw: bool = typer.Option(False, "--compare-raw", help="Also evaluate the student with its raw network masks (same run)."),
-                  tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's score and NMS IoU thresholds by detection F1 on DATASET (a validation render of the TRAINING plant) and store them in the checkpoint.")) -> None:
+                  verify: bool = typer.Option(True, "--verifier/--no-verifier", help="Rescore the student's candidates with the committed verifier (default, when it matches the student)."),
+                  compare_verifier: bool = typer.Option(False, "--compare-verifier", help="Also evaluate the student alone, without the verifier (same run)."),
+                  tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's own score and NMS IoU thresholds (verifier off) by detection F1 on DATASET (a validation render of the TRAINING plant) and store them in the checkpoint.")) -> None:
     """Teacher(s) and student side by side on a held-out dataset: table + JSON."""
     from ..io_utils import write_text_atomic
     from .detector import FlowerDetector
@@ -107,7 +168,7 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
 
     try:
         det = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
-                             mask_refine=mask_refine)
+                             mask_refine=mask_refine, verifier=None if (tune_conf or not verify) else "auto")
         if tune_conf:
             from .evaluate import set_checkpoint_conf, tune_confidence
 
@@ -125,10 +186,14 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
         for t in teacher:
             tt = _teacher(t, dino, sam, "white flower", 0.3, 0.3, device)
             models[f"teacher:{getattr(tt, 'name', t)}"] = tt.label
-        models[f"student:{det.backend_name}@{det.imgsz}"] = detector_fn(det)
+        models[f"student:{det.backend_name}@{det.imgsz}" + (" + verifier" if det.verifier is not None else "")] = detector_fn(det)
+        if compare_verifier and det.verifier is not None:
+            alone = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
+                                   mask_refine=mask_refine, verifier=None)
+            models[f"student:{alone.backend_name}@{alone.imgsz} alone"] = detector_fn(alone)
         if compare_raw and mask_refine:
             raw = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
-                                 mask_refine=False)
+                                 mask_refine=False, verifier=det.verifier)
             models[f"student:{raw.backend_name}@{raw.imgsz} raw masks"] = detector_fn(raw)
         rule = VisibilityRule(min_visib_fract=min_visib, min_px=min_px)
         report = evaluate_detectors(dataset, models, reference=next(iter(models)), rule=rule, success_px=success_px,

@@ -12,7 +12,10 @@ shared by every backend, so backends differ only in the network they run:
 4. masks: each instance's prototype combination is warped (bilinear, inverse affine of the
    letterbox) straight onto the pixels of its box in the original image and thresholded
    at 0.5 probability; pixels outside the box are off (as Ultralytics' ``crop_mask``);
-5. (``mask_refine``, default) each mask refined on the image's colour edges by the guided
+5. (``verifier``, default behind the committed student) the candidates, taken at the
+   verifier's low score floor in step 3, rescored by the second-stage CNN
+   (:mod:`flope.detect.verify`) and kept at or above its threshold, its probability their score;
+6. (``mask_refine``, default) each mask refined on the image's colour edges by the guided
    filter (:mod:`flope.detect.mask_refine`), its centre retaken from the refined mask.
 
 Weights: flope's compact checkpoint (``format: flope.detector/1``: the Ultralytics model
@@ -271,6 +274,23 @@ class _OpenVinoBackend:
         return np.asarray(res[self.model.output(0)]), np.asarray(res[self.model.output(1)])
 
 
+def _resolve_verifier(verifier, weights: Path | None, threads: int | None):
+    """``FlowerDetector``'s ``verifier`` argument -> a FlowerVerifier or None (see its doc)."""
+    if verifier is None:
+        return None
+    from .verify import FlowerVerifier, default_verifier_path
+
+    if isinstance(verifier, FlowerVerifier):
+        return verifier
+    if isinstance(verifier, str) and verifier == "auto":
+        path = default_verifier_path()
+        if weights is None or not path.is_file():
+            return None
+        v = FlowerVerifier.load(path)
+        return v if v.meta.get("detector_file_hash") == _file_hash(Path(weights)) else None
+    return FlowerVerifier.load(verifier)
+
+
 # ----------------------------------------------------------------------------- pre / post
 def letterbox_shape(height: int, width: int, imgsz: int) -> tuple[float, tuple[int, int], tuple[int, int]]:
     """(scale, (new_h, new_w) resized, (in_h, in_w) padded to multiples of 32) for rect inference."""
@@ -306,12 +326,18 @@ class FlowerDetector:
     ``mask_refine``: refine each mask on the image's colour edges with the guided filter
     (:mod:`flope.detect.mask_refine`; ``refine_config`` its parameters) and take the centre from
     the refined mask; False keeps the network's masks (prototypes at 1/4 of the input).
+    ``verifier``: the second stage (:mod:`flope.detect.verify`) that rescores the student's
+    candidates above its ``candidate_conf`` and keeps those with probability >= its
+    ``threshold`` (their score is then that probability; ``conf`` is not used). ``"auto"``
+    (default): the committed verifier when ``weights`` is the student it was trained for (same
+    file hash), else none; None: off; a path or a :class:`~flope.detect.verify.FlowerVerifier`.
     """
 
     def __init__(self, weights: str | Path | None = None, backend: str = "onnx", imgsz: int | None = None,
                  conf: float | None = None, iou: float | None = None, max_det: int = 100,
                  center_method: str = DEFAULT_CENTER_METHOD, device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None,
-                 mask_refine: bool = True, refine_config: GuidedRefineConfig | None = None):
+                 mask_refine: bool = True, refine_config: GuidedRefineConfig | None = None,
+                 verifier="auto"):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.weights = Path(weights) if weights else default_weights()
@@ -329,19 +355,22 @@ class FlowerDetector:
         self.center_method = center_method
         self.mask_refine = bool(mask_refine)
         self.refine_config = refine_config or GuidedRefineConfig()
+        self.verifier = _resolve_verifier(verifier, self.weights, threads)
         self.last_timing: dict[str, float] = {}
 
     @classmethod
     def from_backend(cls, backend, imgsz: int = 640, conf: float = 0.25, iou: float = 0.6, max_det: int = 100,
                      center_method: str = DEFAULT_CENTER_METHOD, mask_refine: bool = True,
-                     refine_config: GuidedRefineConfig | None = None) -> "FlowerDetector":
+                     refine_config: GuidedRefineConfig | None = None, verifier=None) -> "FlowerDetector":
         """A detector around any callable ``x (1, 3, H, W) -> (pred, proto)`` (same layout as the
-        exported network): for custom runtimes and for testing the pre/post-processing."""
+        exported network): for custom runtimes and for testing the pre/post-processing
+        (``verifier``: None, a path or a FlowerVerifier; "auto" needs weights, so it means none)."""
         self = cls.__new__(cls)
         self.weights, self.backend = None, backend
         self.imgsz, self.conf, self.iou, self.max_det = int(imgsz), float(conf), float(iou), int(max_det)
         self.center_method, self.last_timing = center_method, {}
         self.mask_refine, self.refine_config = bool(mask_refine), refine_config or GuidedRefineConfig()
+        self.verifier = _resolve_verifier(verifier, None, None)
         return self
 
     @property
@@ -372,18 +401,29 @@ class FlowerDetector:
         t1 = time.perf_counter()
         pred, proto = self.backend(x)
         t2 = time.perf_counter()
-        out, t_post, t_refine = [], 0.0, 0.0
+        out, t_post, t_verify, t_refine = [], 0.0, 0.0, 0.0
         for iou in ious:
             t3 = time.perf_counter()
             det = self.postprocess(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad, iou=iou)
             t4 = time.perf_counter()
+            if self.verifier is not None and len(det):
+                p = self.verifier(rgb, det)
+                k = np.flatnonzero(p >= self.verifier.config.threshold)
+                det = Detections(det.boxes[k], p[k], det.centers[k], det.masks[k], det.image_size)
+            t5 = time.perf_counter()
             if self.mask_refine and len(det):
                 det = self.refine(rgb, det, copy=False)
-            t_post, t_refine = t_post + (t4 - t3), t_refine + (time.perf_counter() - t4)
+            t_post, t_verify, t_refine = t_post + (t4 - t3), t_verify + (t5 - t4), t_refine + (time.perf_counter() - t5)
             out.append(det)
         self.last_timing = {"pre_ms": (t1 - t0) * 1e3, "net_ms": (t2 - t1) * 1e3, "post_ms": t_post * 1e3,
-                            "refine_ms": t_refine * 1e3}
+                            "verify_ms": t_verify * 1e3, "refine_ms": t_refine * 1e3}
         return out
+
+    @property
+    def score_floor(self) -> float:
+        """The score the network's candidates must exceed: the verifier's ``candidate_conf``
+        when a verifier is on, else ``conf``."""
+        return float(self.verifier.config.candidate_conf) if self.verifier is not None else self.conf
 
     def refine(self, rgb: np.ndarray, det: Detections, copy: bool = True) -> Detections:
         """``det``'s masks refined on ``rgb``'s colour edges (:func:`refine_mask_window`) and kept
@@ -417,7 +457,7 @@ class FlowerDetector:
         nc = p.shape[1] - 4 - nm
         cls_scores = p[:, 4:4 + nc]
         scores = cls_scores.max(1)
-        keep = np.flatnonzero(scores > self.conf)
+        keep = np.flatnonzero(scores > self.score_floor)
         if len(keep) == 0:
             return Detections.empty(h, w)
         p, scores = p[keep], scores[keep]

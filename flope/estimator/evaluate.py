@@ -251,10 +251,14 @@ def evaluate_table1(scene_or_dataset: str | Path, out_dir: str | Path, cfg: Eval
             log(f"student path skipped: {e}")
         else:
             det_bytes = _file_bytes(det.weights)
-            log(f"student path ({det.weights}) ...")
+            if det.verifier is not None:   # the second stage is part of the student's models
+                v = det.verifier
+                det_bytes += _file_bytes(v.path.with_suffix(".onnx") if v.backend == "onnx" else v.path)
+            log(f"student path ({det.weights}{' + verifier ' + str(det.verifier.path) if det.verifier else ''}) ...")
             fn = lambda view: det.detect(view.rgb)  # noqa: E731
             report["paths"]["student"], accs["student"] = run_path(views, fn, est, cfg, pose_bytes + det_bytes)
             report["student_detector"] = str(det.weights)
+            report["student_verifier"] = str(det.verifier.path) if det.verifier is not None else None
             streamer = Estimator(est.orienter, det, est.config)
             report["paths"]["student"]["fps_stream"] = stream_fps(views, streamer)
             if det.thread_safe:

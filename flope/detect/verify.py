@@ -1,0 +1,395 @@
+"""A second stage that rescores the student's candidates: a tiny CNN verifier.
+
+The YOLO11n-seg student's score separates flowers from white buds and white background only so
+well; a lower score threshold finds more of the small, half-hidden flowers but lets those in.
+The verifier looks again at every candidate the student proposes at a low score
+(``candidate_conf``, default 0.02): a 40 × 40 crop around its box (1.5 × the box's long side,
+RGB) with the candidate's *network* mask as a fourth channel, plus the student's score and the
+log areas of its box and mask. It returns the probability that the candidate is a successful
+detection — matched to a true flower within 20 px, the evaluation's rule
+(:mod:`flope.detect.evaluate`) — and :class:`~flope.detect.detector.FlowerDetector` keeps the
+candidates at or above ``threshold`` with that probability as their score, before the guided
+mask refinement (so the refinement runs on the kept candidates only).
+
+- :func:`verifier_crops`, :func:`verifier_features`: the inputs, batch-first.
+- :class:`VerifierNet`: four 3×3 conv blocks (width 16-32-64-64) → global pool, concatenated with
+  the three features → 64 → 1 logit (~65 k parameters).
+- :class:`FlowerVerifier`: load a checkpoint (``torch.load(weights_only=True)``) and score, on
+  ONNX Runtime (the ``.onnx`` twin :func:`save_verifier` writes) or PyTorch.
+- :func:`build_verifier_samples`, :func:`train_verifier`: the training data (candidates of the
+  student on training renders, labelled by the evaluation's matching) and the training loop;
+  ``flope train verifier`` is the command (it picks ``threshold`` by detection F1 on a
+  validation render of the training plant).
+
+Images are RGB uint8 (H, W, 3); boxes pixel-edge ``x1, y1, x2, y2`` (:class:`Detections`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import FormatError
+from ..io_utils import write_bytes_atomic
+from .types import Detections
+
+FORMAT = "flope.verifier/1"
+N_FEATURES = 3
+
+
+@dataclass
+class VerifierConfig:
+    """``crop_size`` px square crops at ``crop_scale`` × the box's long side; ``width`` of the
+    first conv block; the student's candidates above ``candidate_conf`` are verified and those
+    with probability >= ``threshold`` kept."""
+
+    crop_size: int = 40
+    crop_scale: float = 1.5
+    width: int = 16
+    candidate_conf: float = 0.02
+    threshold: float = 0.4
+
+
+def verifier_crops(rgb: np.ndarray, masks: np.ndarray, boxes: np.ndarray, size: int = 40,
+                   scale: float = 1.5) -> np.ndarray:
+    """(N, size, size, 4) uint8: RGB crops centred on each box, side ``scale`` × the box's long
+    side, with the instance mask (0 / 255) as the fourth channel; outside the image is black.
+    Only the window each crop covers is read (no full-image pass per candidate)."""
+    rgb = np.asarray(rgb)
+    H, W = rgb.shape[:2]
+    out = np.zeros((len(boxes), size, size, 4), np.uint8)
+    for i, (x1, y1, x2, y2) in enumerate(np.asarray(boxes, np.float64).reshape(-1, 4)):
+        cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
+        half = max(x2 - x1, y2 - y1) * scale / 2.0 + 1.0
+        a = size / (2.0 * half)
+        u0, v0 = int(max(np.floor(cx - half) - 1, 0)), int(max(np.floor(cy - half) - 1, 0))
+        u1, v1 = int(min(np.ceil(cx + half) + 2, W)), int(min(np.ceil(cy + half) + 2, H))
+        if u1 <= u0 or v1 <= v0:
+            continue
+        # image pixel x maps to a * x + size / 2 - cx * a; the window starts at (u0, v0)
+        M = np.array([[a, 0.0, size / 2.0 - (cx - u0) * a], [0.0, a, size / 2.0 - (cy - v0) * a]], np.float32)
+        flags = cv2.INTER_AREA if half > size else cv2.INTER_LINEAR
+        out[i, :, :, :3] = cv2.warpAffine(np.ascontiguousarray(rgb[v0:v1, u0:u1]), M, (size, size), flags=flags,
+                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        m = np.ascontiguousarray(masks[i][v0:v1, u0:u1], dtype=np.uint8) * np.uint8(255)
+        out[i, :, :, 3] = cv2.warpAffine(m, M, (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
+    return out
+
+
+def verifier_features(boxes: np.ndarray, scores: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """(N, 3) float32: the student's score, log(box area + 1), log(mask area + 1) (pixels; the
+    mask's pixels inside its box, where the student's masks lie)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    area = np.log((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) + 1.0)
+    marea = np.zeros(len(b))
+    for i, (x1, y1, x2, y2) in enumerate(b):
+        m = masks[i]
+        u0, v0 = int(max(np.floor(x1), 0)), int(max(np.floor(y1), 0))
+        u1, v1 = int(min(np.ceil(x2), m.shape[1])), int(min(np.ceil(y2), m.shape[0]))
+        marea[i] = np.log(np.count_nonzero(m[v0:v1, u0:u1]) + 1.0) if (u1 > u0 and v1 > v0) else 0.0
+    return np.stack([np.asarray(scores, np.float64).reshape(-1), area, marea], 1).astype(np.float32)
+
+
+def _torch():
+    import torch
+
+    return torch
+
+
+def make_net(width: int = 16):
+    """The verifier network (see the module doc); input (N, 4, S, S) in [0, 1] and (N, 3)."""
+    torch = _torch()
+    nn = torch.nn
+
+    def blk(a, b):
+        return nn.Sequential(nn.Conv2d(a, b, 3, padding=1, bias=False), nn.BatchNorm2d(b), nn.ReLU(inplace=True))
+
+    class VerifierNet(nn.Module):
+        def __init__(self, w: int):
+            super().__init__()
+            self.f = nn.Sequential(blk(4, w), nn.MaxPool2d(2), blk(w, 2 * w), nn.MaxPool2d(2), blk(2 * w, 4 * w),
+                                   nn.MaxPool2d(2), blk(4 * w, 4 * w), nn.AdaptiveAvgPool2d(1), nn.Flatten())
+            self.h = nn.Sequential(nn.Linear(4 * w + N_FEATURES, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
+
+        def forward(self, x, f):
+            return self.h(torch.cat([self.f(x), f], 1))[:, 0]
+
+    return VerifierNet(int(width))
+
+
+def _to_tensor(crops: np.ndarray):
+    torch = _torch()
+    return torch.from_numpy(np.ascontiguousarray(crops.transpose(0, 3, 1, 2))).float().div_(255.0)
+
+
+def default_verifier_path() -> Path:
+    return Path(__file__).parent / "assets" / "flower-verifier.pt"
+
+
+class FlowerVerifier:
+    """Scores candidates: ``verifier(rgb, detections)`` → (N,) probabilities. The network runs on
+    ONNX Runtime when the checkpoint has its ``.onnx`` twin beside it (``backend`` "auto" or
+    "onnx"; ~6× faster than eager PyTorch for this tiny net on a CPU), else on PyTorch in eval
+    mode without gradients. ``threads``: ONNX Runtime intra-op threads (default 1: no thread
+    pool of its own, whose spinning would slow the detector's network run beside it)."""
+
+    def __init__(self, net, config: VerifierConfig, meta: dict | None = None, path: Path | None = None,
+                 session=None):
+        self.net = net.eval()
+        self.config = config
+        self.meta = meta or {}
+        self.path = path
+        self.session = session
+
+    @property
+    def backend(self) -> str:
+        return "onnx" if self.session is not None else "torch"
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, backend: str = "auto", threads: int = 1) -> "FlowerVerifier":
+        torch = _torch()
+        if backend not in ("auto", "onnx", "torch"):
+            raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
+        p = Path(path) if path else default_verifier_path()
+        if not p.is_file():
+            raise FormatError(p, "<file>", "does not exist (train one with `flope train verifier`)")
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+        if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+            raise FormatError(p, "format", f"expected {FORMAT!r}, got {ck.get('format') if isinstance(ck, dict) else type(ck)}")
+        try:
+            cfg = VerifierConfig(**ck["config"])
+        except (KeyError, TypeError) as e:
+            raise FormatError(p, "config", f"not a VerifierConfig: {e}") from None
+        net = make_net(cfg.width)
+        try:
+            net.load_state_dict(ck["state_dict"])
+        except (KeyError, RuntimeError) as e:
+            raise FormatError(p, "state_dict", f"does not match the config: {e}") from None
+        session = None
+        onnx_path = p.with_suffix(".onnx")
+        if backend == "onnx" and not onnx_path.is_file():
+            raise FormatError(onnx_path, "<file>", "does not exist (save_verifier writes it beside the .pt)")
+        if backend != "torch" and onnx_path.is_file():
+            import onnxruntime as ort
+
+            so = ort.SessionOptions()
+            so.intra_op_num_threads, so.inter_op_num_threads = max(int(threads), 1), 1
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+        return cls(net, cfg, json.loads(ck.get("meta", "{}")), p, session)
+
+    def __call__(self, rgb: np.ndarray, det: Detections) -> np.ndarray:
+        if len(det) == 0:
+            return np.zeros(0, np.float32)
+        c = self.config
+        crops = verifier_crops(rgb, det.masks, det.boxes, c.crop_size, c.crop_scale)
+        f = verifier_features(det.boxes, det.scores, det.masks)
+        if self.session is not None:
+            x = np.ascontiguousarray(crops.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1 / 255)
+            logit = self.session.run(None, {"crops": x, "features": f})[0]
+            return (1.0 / (1.0 + np.exp(-logit.astype(np.float64)))).astype(np.float32)
+        torch = _torch()
+        with torch.no_grad():
+            return torch.sigmoid(self.net(_to_tensor(crops), torch.from_numpy(f))).numpy().astype(np.float32)
+
+    def save(self, path: str | Path) -> Path:
+        return save_verifier(self.net, self.config, path, self.meta)
+
+
+def export_verifier_onnx(net, config: VerifierConfig, path: str | Path) -> Path:
+    """The network as ONNX (opset 17, dynamic batch): inputs ``crops`` (N, 4, S, S) float in [0, 1]
+    and ``features`` (N, 3), output ``logit`` (N,). Written atomically."""
+    import io
+
+    torch = _torch()
+    S = int(config.crop_size)
+    buf = io.BytesIO()
+    net = net.eval()
+    with torch.no_grad():
+        torch.onnx.export(net, (torch.zeros(2, 4, S, S), torch.zeros(2, N_FEATURES)), buf, input_names=["crops", "features"],
+                          output_names=["logit"], dynamic_axes={"crops": {0: "n"}, "features": {0: "n"}, "logit": {0: "n"}},
+                          opset_version=17, dynamo=False)
+    p = Path(path)
+    write_bytes_atomic(p, buf.getvalue())
+    return p
+
+
+def save_verifier(net, config: VerifierConfig, path: str | Path, meta: dict | None = None, onnx: bool = True) -> Path:
+    """Write a verifier checkpoint atomically (tensors and plain types only: loads with
+    ``weights_only=True``) and, with ``onnx``, its ONNX twin beside it (same stem, ``.onnx``)."""
+    import io
+
+    torch = _torch()
+    buf = io.BytesIO()
+    torch.save({"format": FORMAT, "config": asdict(config), "state_dict": net.state_dict(),
+                "meta": json.dumps(meta or {})}, buf)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if onnx:
+        export_verifier_onnx(net, config, p.with_suffix(".onnx"))
+    write_bytes_atomic(p, buf.getvalue())
+    return p
+
+
+def label_candidates(det: Detections, view, rule=None, success_px: float = 20.0, match_px: float = 60.0) -> np.ndarray:
+    """Per detection of one view, the evaluation's verdict (:func:`flope.detect.evaluate.evaluate_view`):
+    1 success (true positive), 3 false (false positive or matched beyond ``success_px``), 2 neutral
+    (on a flower the visibility rule ignores)."""
+    from .evaluate import REF_H, REF_W, VisibilityRule, _scaled_dist
+    from .matching import hungarian, mask_intersections
+
+    rule = rule or VisibilityRule()
+    h, w = det.image_size
+    gts = list(view.gts)
+    true = np.array([rule.is_true(g, h, w) for g in gts], bool)
+    centers = np.array([g.center_px for g in gts], np.float64).reshape(-1, 2)
+    D = _scaled_dist(centers, det.centers, REF_W / w, REF_H / h)
+    st = np.zeros(len(det), np.int8)
+    for gi, di in (hungarian(D, max_cost=match_px) if D.size else []):
+        st[di] = (1 if D[gi, di] <= success_px else 3) if true[gi] else 2
+    gm = np.stack([view.flower_id_map == g.flower_id for g in gts]) if gts else np.zeros((0, h, w), bool)
+    inter, _, area = mask_intersections(gm, det.masks)
+    for di in np.flatnonzero(st == 0):
+        on_ign = inter[~true, di].sum() if (~true).any() else 0.0
+        st[di] = 2 if area[di] > 0 and on_ign >= 0.5 * area[di] else 3
+    return st
+
+
+def build_verifier_samples(datasets, detector, config: VerifierConfig = VerifierConfig(),
+                           max_views: int | None = None, progress=None) -> dict:
+    """Candidates of ``detector`` (a :class:`FlowerDetector`; run at ``config.candidate_conf``
+    with raw masks) on every view of ``datasets`` (BOP paths or datasets; ``max_views`` each):
+    ``{"X": (N, S, S, 4) uint8, "F": (N, 3) float32, "Y": (N,) bool}``. The label is the
+    evaluation's verdict on the candidate *after* the mask refinement (as it will be reported);
+    neutral candidates are left out."""
+    from ._util import open_dataset
+
+    conf0, refine0 = detector.conf, detector.mask_refine
+    ver0 = getattr(detector, "verifier", None)
+    detector.conf, detector.mask_refine, detector.verifier = config.candidate_conf, False, None
+    X, F, Y = [], [], []
+    try:
+        for ds in datasets:
+            ds = open_dataset(ds)
+            n = len(ds) if max_views is None else min(len(ds), int(max_views))
+            for i in range(n):
+                v = ds[i]
+                d = detector.detect(v.rgb)
+                if len(d):
+                    st = label_candidates(detector.refine(v.rgb, d), v)
+                    k = np.flatnonzero(st != 2)
+                    if len(k):
+                        dd = d.select(k)
+                        X.append(verifier_crops(v.rgb, dd.masks, dd.boxes, config.crop_size, config.crop_scale))
+                        F.append(verifier_features(dd.boxes, dd.scores, dd.masks))
+                        Y.append(st[k] == 1)
+                if progress is not None:
+                    progress()
+    finally:
+        detector.conf, detector.mask_refine, detector.verifier = conf0, refine0, ver0
+    S = config.crop_size
+    return {"X": np.concatenate(X) if X else np.zeros((0, S, S, 4), np.uint8),
+            "F": np.concatenate(F) if F else np.zeros((0, N_FEATURES), np.float32),
+            "Y": np.concatenate(Y) if Y else np.zeros(0, bool)}
+
+
+def train_verifier(samples: dict, config: VerifierConfig = VerifierConfig(), epochs: int = 12, batch: int = 256,
+                   lr: float = 2e-3, seed: int = 0, threads: int | None = None, log=print):
+    """Train :func:`make_net` on ``samples`` (:func:`build_verifier_samples`) with BCE, AdamW and
+    a one-cycle schedule; augmentation: flips, 90° turns (a flower is radially symmetric) and
+    brightness. Returns the network in eval mode."""
+    torch = _torch()
+    if threads:
+        torch.set_num_threads(int(threads))
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    Y = torch.from_numpy(np.asarray(samples["Y"], np.float32))
+    if len(Y) == 0 or bool((Y == Y[0]).all()):
+        raise ValueError("verifier samples need both successful and false candidates")
+    X = _to_tensor(np.asarray(samples["X"], np.uint8))
+    Fe = torch.from_numpy(np.asarray(samples["F"], np.float32))
+    net = make_net(config.width)
+    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
+    steps = epochs * ((len(Y) + batch - 1) // batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
+    lossf = torch.nn.BCEWithLogitsLoss()
+    for ep in range(epochs):
+        net.train()
+        perm = torch.from_numpy(rng.permutation(len(Y)))
+        t0, total = time.perf_counter(), 0.0
+        for i in range(0, len(Y), batch):
+            idx = perm[i:i + batch]
+            x = X[idx]
+            if rng.random() < 0.5:
+                x = x.flip(3)
+            if rng.random() < 0.5:
+                x = x.flip(2)
+            x = torch.rot90(x, int(rng.integers(4)), (2, 3))
+            gain = torch.from_numpy(rng.uniform(0.8, 1.2, (len(x), 1, 1, 1)).astype(np.float32))
+            x = torch.cat([(x[:, :3] * gain).clamp_(0, 1), x[:, 3:]], 1)
+            loss = lossf(net(x, Fe[idx]), Y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * len(idx)
+        if log:
+            log(f"verifier epoch {ep + 1}/{epochs}: loss {total / len(Y):.4f} ({time.perf_counter() - t0:.0f} s)")
+    return net.eval()
+
+
+def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tuple(np.round(np.arange(0.05, 0.951, 0.05), 2)),
+                   max_views: int | None = None, rule=None, progress=None) -> dict:
+    """The verifier's ``threshold`` by detection F1 (success rate and precision, the evaluation's
+    matching after the mask refinement) on ``dataset`` — a validation render of the *training*
+    plant, never the held-out test plant. The network runs once per view at the verifier's
+    ``candidate_conf`` with raw masks; the verifier scores those (as in ``detect``), each threshold
+    keeps its share, refined. Returns ``{"best_threshold", "by_threshold": {t: {success_rate,
+    precision, f1}}, "student_only": the same rates for the student's own score threshold,
+    "views"}``."""
+    from ._util import open_dataset
+    from .evaluate import VisibilityRule
+
+    rule = rule or VisibilityRule()
+    ds = open_dataset(dataset)
+    n = len(ds) if max_views is None else min(len(ds), int(max_views))
+    saved = detector.conf, detector.mask_refine, detector.verifier
+    counts = {float(t): [0, 0] for t in thresholds}   # successes (tp), false detections (fp)
+    base, n_true = [0, 0], 0
+
+    def add(c, det, view):
+        if len(det):
+            st = label_candidates(det, view, rule)
+            c[0] += int((st == 1).sum())
+            c[1] += int((st == 3).sum())
+
+    try:
+        detector.conf, detector.mask_refine, detector.verifier = verifier.config.candidate_conf, False, None
+        for i in range(n):
+            v = ds[i]
+            h, w = v.rgb.shape[:2]
+            n_true += sum(rule.is_true(g, h, w) for g in v.gts)
+            raw = detector.detect(v.rgb)
+            if len(raw):
+                p = verifier(v.rgb, raw)
+                refined = detector.refine(v.rgb, raw) if saved[1] else raw
+                add(base, refined.select(np.flatnonzero(refined.scores > saved[0])), v)
+                for t, c in counts.items():
+                    add(c, refined.select(np.flatnonzero(p >= t)), v)
+            if progress is not None:
+                progress()
+    finally:
+        detector.conf, detector.mask_refine, detector.verifier = saved
+
+    def rates(tp, fp):
+        sr, pr = tp / max(n_true, 1), tp / max(tp + fp, 1)
+        return {"success_rate": sr, "precision": pr, "f1": 2 * sr * pr / (sr + pr) if sr + pr > 0 else 0.0}
+
+    by = {t: rates(*c) for t, c in counts.items()}
+    best = max(by, key=lambda t: by[t]["f1"])
+    return {"best_threshold": best, "by_threshold": by, "student_only": rates(*base), "views": n, "true_flowers": n_true}
