@@ -171,3 +171,23 @@ def test_onnx_and_torch_verifiers_agree(rendered):
     a = FlowerVerifier.load(backend="onnx")(v.rgb, d)
     b = FlowerVerifier.load(backend="torch")(v.rgb, d)
     np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_the_detectors_window_path_scores_as_the_full_masks_do(rendered):
+    """FlowerDetector verifies candidates from their box-sized masks, before making full-image
+    masks: the scores must be those of the public call on the full-image detections."""
+    from flope.dataset import BopDataset
+    from flope.detect import FlowerDetector
+    from flope.detect.detector import letterbox
+
+    det = FlowerDetector(backend="onnx", threads=1)
+    v = det.verifier
+    rgb = BopDataset(rendered)[2].rgb
+    x, _, pad = letterbox(rgb, det.imgsz)
+    pred, proto = det.backend(x)
+    boxes, scores, windows = det._decode(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad)
+    assert len(boxes) >= 3 and scores.min() > v.config.candidate_conf
+    full = det._assemble(boxes, scores, windows, rgb.shape[:2])
+    np.testing.assert_allclose(v.score_windows(rgb, boxes, scores, windows), v(rgb, full), atol=1e-6)
+    kept = det(rgb)
+    assert len(kept) == int((v(rgb, full) >= v.config.threshold).sum())

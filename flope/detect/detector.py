@@ -404,16 +404,20 @@ class FlowerDetector:
         out, t_post, t_verify, t_refine = [], 0.0, 0.0, 0.0
         for iou in ious:
             t3 = time.perf_counter()
-            det = self.postprocess(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad, iou=iou)
+            boxes, scores, windows = self._decode(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad, iou=iou)
             t4 = time.perf_counter()
-            if self.verifier is not None and len(det):
-                p = self.verifier(rgb, det)
-                k = np.flatnonzero(p >= self.verifier.config.threshold)
-                det = Detections(det.boxes[k], p[k], det.centers[k], det.masks[k], det.image_size)
+            if self.verifier is not None and len(boxes):   # before the full-image masks: only the kept get them
+                scores = self.verifier.score_windows(rgb, boxes, scores, windows)
+                k = np.flatnonzero(scores >= self.verifier.config.threshold)
+                boxes, scores, windows = boxes[k], scores[k], [windows[j] for j in k]
             t5 = time.perf_counter()
+            det = self._assemble(boxes, scores, windows, rgb.shape[:2])
+            t6 = time.perf_counter()
             if self.mask_refine and len(det):
                 det = self.refine(rgb, det, copy=False)
-            t_post, t_verify, t_refine = t_post + (t4 - t3), t_verify + (t5 - t4), t_refine + (time.perf_counter() - t5)
+            t_post += (t4 - t3) + (t6 - t5)          # decoding and the full-image masks
+            t_verify += t5 - t4
+            t_refine += time.perf_counter() - t6
             out.append(det)
         self.last_timing = {"pre_ms": (t1 - t0) * 1e3, "net_ms": (t2 - t1) * 1e3, "post_ms": t_post * 1e3,
                             "verify_ms": t_verify * 1e3, "refine_ms": t_refine * 1e3}
@@ -451,6 +455,13 @@ class FlowerDetector:
                     pad: tuple[float, float], iou: float | None = None) -> Detections:
         """Network outputs of one image -> :class:`Detections` in original pixels (NMS at ``iou``,
         default ``self.iou``)."""
+        return self._assemble(*self._decode(pred, proto, image_hw, input_hw, pad, iou), image_hw)
+
+    def _decode(self, pred: np.ndarray, proto: np.ndarray, image_hw: tuple[int, int], input_hw: tuple[int, int],
+                pad: tuple[float, float], iou: float | None = None):
+        """Score filter (``score_floor``), NMS, letterbox inverse and each instance's mask on the
+        pixels of its box: ``(boxes (N, 4), scores (N,), windows [(u0, v0, bool mask)])``; the
+        full-image masks are made by :meth:`_assemble`, for the candidates kept."""
         h, w = image_hw
         nm = proto.shape[0]
         p = pred.T  # (A, 4 + nc + nm)
@@ -459,7 +470,7 @@ class FlowerDetector:
         scores = cls_scores.max(1)
         keep = np.flatnonzero(scores > self.score_floor)
         if len(keep) == 0:
-            return Detections.empty(h, w)
+            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), []
         p, scores = p[keep], scores[keep]
         if len(p) > MAX_NMS:  # keep the best candidates only (as Ultralytics' max_nms)
             top = np.argpartition(-scores, MAX_NMS)[:MAX_NMS]
@@ -474,9 +485,7 @@ class FlowerDetector:
         coefs = p[:, 4 + nc:]
         ph, pw = proto.shape[1:]
         down_x, down_y = input_hw[1] / pw, input_hw[0] / ph  # 4
-        masks = np.zeros((len(p), h, w), bool)
-        centers = np.full((len(p), 2), np.nan)
-        ok = np.ones(len(p), bool)
+        windows, ok = [], np.ones(len(p), bool)
         for i in range(len(p)):
             x1, y1, x2, y2 = boxes[i]
             # output pixels whose centres lie in the box
@@ -504,11 +513,18 @@ class FlowerDetector:
             if not m.any():
                 ok[i] = False
                 continue
-            masks[i, v0:v1 + 1, u0:u1 + 1] = m
-            c = mask_center(m, self.center_method)
-            centers[i] = (c[0] + u0, c[1] + v0)
-        if not ok.all():
-            masks, boxes, scores, centers = masks[ok], boxes[ok], scores[ok], centers[ok]
+            windows.append((u0, v0, m))
+        return boxes[ok], scores[ok].astype(np.float32), windows
+
+    def _assemble(self, boxes: np.ndarray, scores: np.ndarray, windows, image_hw: tuple[int, int]) -> Detections:
+        """Full-image masks and centres (``center_method``) of decoded candidates."""
+        h, w = image_hw
         if len(boxes) == 0:
             return Detections.empty(h, w)
+        masks = np.zeros((len(boxes), h, w), bool)
+        centers = np.full((len(boxes), 2), np.nan)
+        for i, (u0, v0, m) in enumerate(windows):
+            masks[i, v0:v0 + m.shape[0], u0:u0 + m.shape[1]] = m
+            c = mask_center(m, self.center_method)
+            centers[i] = (c[0] + u0, c[1] + v0)
         return Detections(boxes, scores, centers, masks, (h, w))

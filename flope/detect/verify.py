@@ -55,44 +55,73 @@ class VerifierConfig:
     threshold: float = 0.4
 
 
+def _crop_region(box, size: int, scale: float, H: int, W: int):
+    """The crop's affine scale ``a`` and centre, and the image window ``(u0, v0, u1, v1)`` it reads."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
+    half = max(x2 - x1, y2 - y1) * scale / 2.0 + 1.0
+    u0, v0 = int(max(np.floor(cx - half) - 1, 0)), int(max(np.floor(cy - half) - 1, 0))
+    u1, v1 = int(min(np.ceil(cx + half) + 2, W)), int(min(np.ceil(cy + half) + 2, H))
+    return size / (2.0 * half), half, cx, cy, (u0, v0, u1, v1)
+
+
+def crops_from_windows(rgb: np.ndarray, boxes: np.ndarray, windows, size: int = 40, scale: float = 1.5) -> np.ndarray:
+    """:func:`verifier_crops` from per-candidate mask windows ``(u0, v0, mask)`` (the mask is
+    zero outside its window: the detector's box-sized masks, before they are pasted into
+    full-image arrays)."""
+    rgb = np.asarray(rgb)
+    H, W = rgb.shape[:2]
+    out = np.zeros((len(boxes), size, size, 4), np.uint8)
+    for i, box in enumerate(np.asarray(boxes, np.float64).reshape(-1, 4)):
+        a, half, cx, cy, (u0, v0, u1, v1) = _crop_region(box, size, scale, H, W)
+        if u1 <= u0 or v1 <= v0:
+            continue
+        flags = cv2.INTER_AREA if half > size else cv2.INTER_LINEAR
+        # image pixel x maps to a * x + size / 2 - cx * a; a window starting at (x0, y0) shifts it
+        M = np.array([[a, 0.0, size / 2.0 - (cx - u0) * a], [0.0, a, size / 2.0 - (cy - v0) * a]], np.float32)
+        out[i, :, :, :3] = cv2.warpAffine(np.ascontiguousarray(rgb[v0:v1, u0:u1]), M, (size, size), flags=flags,
+                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mx0, my0, m = windows[i]
+        if m.size == 0:
+            continue
+        Mm = np.array([[a, 0.0, size / 2.0 - (cx - mx0) * a], [0.0, a, size / 2.0 - (cy - my0) * a]], np.float32)
+        out[i, :, :, 3] = cv2.warpAffine(np.ascontiguousarray(m, dtype=np.uint8) * np.uint8(255), Mm, (size, size),
+                                         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out
+
+
 def verifier_crops(rgb: np.ndarray, masks: np.ndarray, boxes: np.ndarray, size: int = 40,
                    scale: float = 1.5) -> np.ndarray:
     """(N, size, size, 4) uint8: RGB crops centred on each box, side ``scale`` × the box's long
     side, with the instance mask (0 / 255) as the fourth channel; outside the image is black.
     Only the window each crop covers is read (no full-image pass per candidate)."""
-    rgb = np.asarray(rgb)
-    H, W = rgb.shape[:2]
-    out = np.zeros((len(boxes), size, size, 4), np.uint8)
-    for i, (x1, y1, x2, y2) in enumerate(np.asarray(boxes, np.float64).reshape(-1, 4)):
-        cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
-        half = max(x2 - x1, y2 - y1) * scale / 2.0 + 1.0
-        a = size / (2.0 * half)
-        u0, v0 = int(max(np.floor(cx - half) - 1, 0)), int(max(np.floor(cy - half) - 1, 0))
-        u1, v1 = int(min(np.ceil(cx + half) + 2, W)), int(min(np.ceil(cy + half) + 2, H))
-        if u1 <= u0 or v1 <= v0:
-            continue
-        # image pixel x maps to a * x + size / 2 - cx * a; the window starts at (u0, v0)
-        M = np.array([[a, 0.0, size / 2.0 - (cx - u0) * a], [0.0, a, size / 2.0 - (cy - v0) * a]], np.float32)
-        flags = cv2.INTER_AREA if half > size else cv2.INTER_LINEAR
-        out[i, :, :, :3] = cv2.warpAffine(np.ascontiguousarray(rgb[v0:v1, u0:u1]), M, (size, size), flags=flags,
-                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        m = np.ascontiguousarray(masks[i][v0:v1, u0:u1], dtype=np.uint8) * np.uint8(255)
-        out[i, :, :, 3] = cv2.warpAffine(m, M, (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
-    return out
+    H, W = np.asarray(rgb).shape[:2]
+    windows = []
+    for i, box in enumerate(np.asarray(boxes, np.float64).reshape(-1, 4)):
+        _, _, _, _, (u0, v0, u1, v1) = _crop_region(box, size, scale, H, W)
+        windows.append((u0, v0, masks[i][v0:max(v1, v0), u0:max(u1, u0)]))
+    return crops_from_windows(rgb, boxes, windows, size, scale)
+
+
+def features_from_windows(boxes: np.ndarray, scores: np.ndarray, mask_pixels: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 from the mask pixel counts (see :func:`verifier_features`)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    area = np.log((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) + 1.0)
+    marea = np.log(np.asarray(mask_pixels, np.float64).reshape(-1) + 1.0)
+    return np.stack([np.asarray(scores, np.float64).reshape(-1), area, marea], 1).astype(np.float32)
 
 
 def verifier_features(boxes: np.ndarray, scores: np.ndarray, masks: np.ndarray) -> np.ndarray:
     """(N, 3) float32: the student's score, log(box area + 1), log(mask area + 1) (pixels; the
     mask's pixels inside its box, where the student's masks lie)."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    area = np.log((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) + 1.0)
-    marea = np.zeros(len(b))
+    npx = np.zeros(len(b))
     for i, (x1, y1, x2, y2) in enumerate(b):
         m = masks[i]
         u0, v0 = int(max(np.floor(x1), 0)), int(max(np.floor(y1), 0))
         u1, v1 = int(min(np.ceil(x2), m.shape[1])), int(min(np.ceil(y2), m.shape[0]))
-        marea[i] = np.log(np.count_nonzero(m[v0:v1, u0:u1]) + 1.0) if (u1 > u0 and v1 > v0) else 0.0
-    return np.stack([np.asarray(scores, np.float64).reshape(-1), area, marea], 1).astype(np.float32)
+        npx[i] = np.count_nonzero(m[v0:v1, u0:u1]) if (u1 > u0 and v1 > v0) else 0
+    return features_from_windows(b, scores, npx)
 
 
 def _torch():
@@ -187,8 +216,23 @@ class FlowerVerifier:
         if len(det) == 0:
             return np.zeros(0, np.float32)
         c = self.config
-        crops = verifier_crops(rgb, det.masks, det.boxes, c.crop_size, c.crop_scale)
-        f = verifier_features(det.boxes, det.scores, det.masks)
+        return self.score(verifier_crops(rgb, det.masks, det.boxes, c.crop_size, c.crop_scale),
+                          verifier_features(det.boxes, det.scores, det.masks))
+
+    def score_windows(self, rgb: np.ndarray, boxes: np.ndarray, scores: np.ndarray, windows) -> np.ndarray:
+        """Probabilities from box-window masks ``(u0, v0, mask)`` (the detector's path: no
+        full-image mask is made for a candidate it rejects). Same values as ``__call__``."""
+        if len(boxes) == 0:
+            return np.zeros(0, np.float32)
+        c = self.config
+        npx = [np.count_nonzero(m) for _, _, m in windows]
+        return self.score(crops_from_windows(rgb, boxes, windows, c.crop_size, c.crop_scale),
+                          features_from_windows(boxes, scores, npx))
+
+    def score(self, crops: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """The network on prepared inputs: (N, S, S, 4) uint8 crops and (N, 3) features."""
+        if len(crops) == 0:
+            return np.zeros(0, np.float32)
         if self.session is not None:
             x = np.ascontiguousarray(crops.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1 / 255)
             logit = self.session.run(None, {"crops": x, "features": f})[0]
