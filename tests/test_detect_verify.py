@@ -43,7 +43,13 @@ def test_crops_centre_the_box_carry_the_mask_and_black_out_the_outside():
     assert c[0, 2, 2].max() == 0 and c[0, 37, 37].max() == 0     # the margin: image background, no mask
     assert c[1, 35:, 35:].max() == 0                             # beyond the image border: black
     f = verifier_features(boxes, np.array([0.5, 0.1]), np.stack([mask, mask]))
-    np.testing.assert_allclose(f[0], [0.5, np.log(401.0), np.log(401.0)], rtol=1e-6)
+    k = (1280 / 200) ** 2                                        # areas in pixels of a 1280-wide image
+    np.testing.assert_allclose(f[0], [0.5, np.log(400 * k + 1), np.log(400 * k + 1)], rtol=1e-6)
+    # the same flower in an image twice as large (boxes and masks twice the size): the same inputs
+    big = np.zeros((200, 400), bool)
+    big[40:80, 100:140] = True
+    f2 = verifier_features(boxes[:1] * 2, np.array([0.5]), big[None])
+    np.testing.assert_allclose(f2[0], f[0], rtol=1e-6)
 
 
 def test_checkpoint_round_trip_and_clear_errors(tmp_path):

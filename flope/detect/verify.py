@@ -40,6 +40,7 @@ from .types import Detections
 
 FORMAT = "flope.verifier/1"
 N_FEATURES = 3
+REF_WIDTH = 1280   # the verifier's area inputs are in pixels of an image this wide
 
 
 @dataclass
@@ -103,17 +104,21 @@ def verifier_crops(rgb: np.ndarray, masks: np.ndarray, boxes: np.ndarray, size: 
     return crops_from_windows(rgb, boxes, windows, size, scale)
 
 
-def features_from_windows(boxes: np.ndarray, scores: np.ndarray, mask_pixels: np.ndarray) -> np.ndarray:
+def features_from_windows(boxes: np.ndarray, scores: np.ndarray, mask_pixels: np.ndarray,
+                          image_width: int = REF_WIDTH) -> np.ndarray:
     """(N, 3) float32 from the mask pixel counts (see :func:`verifier_features`)."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    area = np.log((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) + 1.0)
-    marea = np.log(np.asarray(mask_pixels, np.float64).reshape(-1) + 1.0)
+    k = (REF_WIDTH / float(image_width)) ** 2      # areas in pixels of a 1280-wide image
+    area = np.log((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) * k + 1.0)
+    marea = np.log(np.asarray(mask_pixels, np.float64).reshape(-1) * k + 1.0)
     return np.stack([np.asarray(scores, np.float64).reshape(-1), area, marea], 1).astype(np.float32)
 
 
 def verifier_features(boxes: np.ndarray, scores: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """(N, 3) float32: the student's score, log(box area + 1), log(mask area + 1) (pixels; the
-    mask's pixels inside its box, where the student's masks lie)."""
+    """(N, 3) float32: the student's score, log(box area + 1), log(mask area + 1) — areas in
+    pixels of the image scaled to 1280 wide (the training renders' width; the student runs at an
+    input scaled the same way), the mask's pixels counted inside its box, where the student's
+    masks lie."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
     npx = np.zeros(len(b))
     for i, (x1, y1, x2, y2) in enumerate(b):
@@ -121,7 +126,7 @@ def verifier_features(boxes: np.ndarray, scores: np.ndarray, masks: np.ndarray) 
         u0, v0 = int(max(np.floor(x1), 0)), int(max(np.floor(y1), 0))
         u1, v1 = int(min(np.ceil(x2), m.shape[1])), int(min(np.ceil(y2), m.shape[0]))
         npx[i] = np.count_nonzero(m[v0:v1, u0:u1]) if (u1 > u0 and v1 > v0) else 0
-    return features_from_windows(b, scores, npx)
+    return features_from_windows(b, scores, npx, masks.shape[-1])
 
 
 def _torch():
@@ -227,7 +232,7 @@ class FlowerVerifier:
         c = self.config
         npx = [np.count_nonzero(m) for _, _, m in windows]
         return self.score(crops_from_windows(rgb, boxes, windows, c.crop_size, c.crop_scale),
-                          features_from_windows(boxes, scores, npx))
+                          features_from_windows(boxes, scores, npx, np.asarray(rgb).shape[1]))
 
     def score(self, crops: np.ndarray, f: np.ndarray) -> np.ndarray:
         """The network on prepared inputs: (N, S, S, 4) uint8 crops and (N, 3) features."""
