@@ -137,35 +137,33 @@ def main() -> None:
     # timed interleaved with the refined detector so that both see the same machine load
     if det_name.startswith("student"):
         raw = FlowerDetector(args.detector, backend="onnx", threads=args.threads, mask_refine=False)
-        raw.detect(views[0].rgb)
-        t_ref, t_raw = [], []
-        for v in views:
-            t0 = time.perf_counter()
-            det.detect(v.rgb)
-            t1 = time.perf_counter()
-            raw.detect(v.rgb)
-            t_ref.append((t1 - t0) * 1e3)
-            t_raw.append((time.perf_counter() - t1) * 1e3)
-        res["detect_ms_interleaved"] = {"refined": float(np.mean(t_ref)), "raw_masks": float(np.mean(t_raw))}
+        t_ref, t_raw = _interleaved_ms(det, raw, views)
+        res["detect_ms_interleaved"] = {"refined": t_ref, "raw_masks": t_raw}
         Path(args.out).write_text(json.dumps(res, indent=2))
-        print(f"detect with / without the mask refinement (interleaved, same frames): {np.mean(t_ref):.1f} / "
-              f"{np.mean(t_raw):.1f} ms ({np.mean(t_ref) / max(np.mean(t_raw), 1e-9):.2f}×)")
+        print(f"detect with / without the mask refinement (interleaved, same frames): {t_ref:.1f} / "
+              f"{t_raw:.1f} ms ({t_ref / max(t_raw, 1e-9):.2f}×)")
         if det.verifier is not None:   # and without the second-stage verifier (the student's own threshold)
             alone = FlowerDetector(args.detector, backend="onnx", threads=args.threads, verifier=None)
-            alone.detect(views[0].rgb)
-            t_ver, t_alone = [], []
-            for v in views:
-                t0 = time.perf_counter()
-                det.detect(v.rgb)
-                t1 = time.perf_counter()
-                alone.detect(v.rgb)
-                t_ver.append((t1 - t0) * 1e3)
-                t_alone.append((time.perf_counter() - t1) * 1e3)
-            res["detect_ms_interleaved"].update({"with_verifier": float(np.mean(t_ver)),
-                                                 "without_verifier": float(np.mean(t_alone))})
+            t_ver, t_alone = _interleaved_ms(det, alone, views)
+            res["detect_ms_interleaved"].update({"with_verifier": t_ver, "without_verifier": t_alone})
             Path(args.out).write_text(json.dumps(res, indent=2))
-            print(f"detect with / without the verifier (interleaved, same frames): {np.mean(t_ver):.1f} / "
-                  f"{np.mean(t_alone):.1f} ms ({np.mean(t_ver) / max(np.mean(t_alone), 1e-9):.2f}×)")
+            print(f"detect with / without the verifier (interleaved, same frames): {t_ver:.1f} / "
+                  f"{t_alone:.1f} ms ({t_ver / max(t_alone, 1e-9):.2f}×)")
+
+
+def _interleaved_ms(a, b, views) -> tuple[float, float]:
+    """Mean ms per frame of detectors ``a`` and ``b``, timed on each frame in turn so that both
+    see the same machine load (``b`` warmed up first on the first frame)."""
+    b.detect(views[0].rgb)
+    t_a, t_b = [], []
+    for v in views:
+        t0 = time.perf_counter()
+        a.detect(v.rgb)
+        t1 = time.perf_counter()
+        b.detect(v.rgb)
+        t_a.append((t1 - t0) * 1e3)
+        t_b.append((time.perf_counter() - t1) * 1e3)
+    return float(np.mean(t_a)), float(np.mean(t_b))
 
 
 if __name__ == "__main__":

@@ -98,18 +98,52 @@ class _Acc:
         self.sized = []  # (visible px at 1280x720, success) per true flower
 
 
+@dataclass
+class ViewMatch:
+    """The evaluation's matching of one view's detections to its flowers (:func:`match_view`)."""
+
+    gts: list
+    true: np.ndarray        # (G,) bool: the flower counts (visibility rule)
+    D: np.ndarray           # (G, N) centre distances, px at 1280x720
+    pairs: list             # Hungarian (gt, detection) pairs within match_px
+    det_state: np.ndarray   # (N,) int8: 1 success (TP), 2 neutral (on an ignored flower), 3 false (FP)
+    inter: np.ndarray       # (G, N) mask intersections
+    area_gt: np.ndarray
+    area_det: np.ndarray
+
+
+def match_view(det: Detections, view, rule: VisibilityRule, success_px: float = 20.0,
+               match_px: float = 60.0) -> ViewMatch:
+    """Match one view's detections to its flowers by 2D centre (Hungarian within ``match_px``)
+    and give each detection its verdict: a success within ``success_px`` of a true flower, neutral
+    when matched to — or, unmatched, lying mostly on — a flower the visibility rule ignores, else
+    false."""
+    h, w = det.image_size
+    gts = list(view.gts)
+    true = np.array([rule.is_true(g, h, w) for g in gts], bool)
+    centers = np.array([g.center_px for g in gts], np.float64).reshape(-1, 2)
+    D = _scaled_dist(centers, det.centers, REF_W / w, REF_H / h)
+    pairs = hungarian(D, max_cost=match_px) if D.size else []
+    det_state = np.zeros(len(det), np.int8)  # 0 unmatched until the mask test below
+    for gi, di in pairs:
+        det_state[di] = (1 if D[gi, di] <= success_px else 3) if true[gi] else 2
+    gt_masks = np.stack([view.flower_id_map == g.flower_id for g in gts]) if gts else np.zeros((0, h, w), bool)
+    inter, area_gt, area_det = mask_intersections(gt_masks, det.masks)
+    for di in np.flatnonzero(det_state == 0):  # unmatched: neutral when it lies mostly on an ignored flower
+        on_ignored = inter[~true, di].sum() if (~true).any() else 0.0
+        det_state[di] = 2 if area_det[di] > 0 and on_ignored >= 0.5 * area_det[di] else 3
+    return ViewMatch(gts, true, D, pairs, det_state, inter, area_gt, area_det)
+
+
 def evaluate_view(det: Detections, view, rule: VisibilityRule, acc: _Acc, success_px: float, match_px: float,
                   ref: Detections | None = None) -> None:
     h, w = det.image_size
     sx, sy = REF_W / w, REF_H / h
-    gts = list(view.gts)
-    true = np.array([rule.is_true(g, h, w) for g in gts], bool)
+    vm = match_view(det, view, rule, success_px, match_px)
+    gts, true, D, pairs, det_state = vm.gts, vm.true, vm.D, vm.pairs, vm.det_state
+    inter, area_gt, area_det = vm.inter, vm.area_gt, vm.area_det
     acc.n_true += int(true.sum())
     acc.n_det += len(det)
-    centers = np.array([g.center_px for g in gts], np.float64).reshape(-1, 2)
-    D = _scaled_dist(centers, det.centers, sx, sy)
-    pairs = hungarian(D, max_cost=match_px) if D.size else []
-    det_state = np.zeros(len(det), np.int8)  # 0 unmatched, 1 TP, 2 neutral, 3 FP
     hit = np.zeros(len(gts), bool)
     for gi, di in pairs:
         d = D[gi, di]
@@ -119,18 +153,8 @@ def evaluate_view(det: Detections, view, rule: VisibilityRule, acc: _Acc, succes
             if d <= success_px:
                 acc.success += 1
                 acc.err_success.append(d)
-                det_state[di] = 1
-            else:
-                det_state[di] = 3
-        else:
-            det_state[di] = 2
     for gi in np.flatnonzero(true):
         acc.sized.append((float(gts[gi].px_count_visib) * sx * sy, bool(hit[gi])))
-    gt_masks = np.stack([view.flower_id_map == g.flower_id for g in gts]) if gts else np.zeros((0, h, w), bool)
-    inter, area_gt, area_det = mask_intersections(gt_masks, det.masks)
-    for di in np.flatnonzero(det_state == 0):  # unmatched: neutral when it lies mostly on an ignored flower
-        on_ignored = inter[~true, di].sum() if (~true).any() else 0.0
-        det_state[di] = 2 if area_det[di] > 0 and on_ignored >= 0.5 * area_det[di] else 3
     acc.tp += int((det_state == 1).sum())
     acc.fp += int((det_state == 3).sum())
     # truth DICE for true positives

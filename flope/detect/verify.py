@@ -12,7 +12,7 @@ candidates at or above ``threshold`` with that probability as their score, befor
 mask refinement (so the refinement runs on the kept candidates only).
 
 - :func:`verifier_crops`, :func:`verifier_features`: the inputs, batch-first.
-- :class:`VerifierNet`: four 3×3 conv blocks (width 16-32-64-64) → global pool, concatenated with
+- :func:`make_net`: four 3×3 conv blocks (width 16-32-64-64) → global pool, concatenated with
   the three features → 64 → 1 logit (~65 k parameters).
 - :class:`FlowerVerifier`: load a checkpoint (``torch.load(weights_only=True)``) and score, on
   ONNX Runtime (the ``.onnx`` twin :func:`save_verifier` writes) or PyTorch.
@@ -119,13 +119,13 @@ def verifier_features(boxes: np.ndarray, scores: np.ndarray, masks: np.ndarray) 
     pixels of the image scaled to 1280 wide (the training renders' width; the student runs at an
     input scaled the same way), the mask's pixels counted inside its box, where the student's
     masks lie."""
+    from .mask_refine import box_pixel_bounds
+
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
     npx = np.zeros(len(b))
-    for i, (x1, y1, x2, y2) in enumerate(b):
-        m = masks[i]
-        u0, v0 = int(max(np.floor(x1), 0)), int(max(np.floor(y1), 0))
-        u1, v1 = int(min(np.ceil(x2), m.shape[1])), int(min(np.ceil(y2), m.shape[0]))
-        npx[i] = np.count_nonzero(m[v0:v1, u0:u1]) if (u1 > u0 and v1 > v0) else 0
+    for i, box in enumerate(b):
+        u0, v0, u1, v1 = box_pixel_bounds(box, *masks[i].shape)
+        npx[i] = np.count_nonzero(masks[i][v0:v1, u0:u1]) if (u1 > u0 and v1 > v0) else 0
     return features_from_windows(b, scores, npx, masks.shape[-1])
 
 
@@ -286,27 +286,12 @@ def save_verifier(net, config: VerifierConfig, path: str | Path, meta: dict | No
 
 
 def label_candidates(det: Detections, view, rule=None, success_px: float = 20.0, match_px: float = 60.0) -> np.ndarray:
-    """Per detection of one view, the evaluation's verdict (:func:`flope.detect.evaluate.evaluate_view`):
+    """Per detection of one view, the evaluation's verdict (:func:`flope.detect.evaluate.match_view`):
     1 success (true positive), 3 false (false positive or matched beyond ``success_px``), 2 neutral
     (on a flower the visibility rule ignores)."""
-    from .evaluate import REF_H, REF_W, VisibilityRule, _scaled_dist
-    from .matching import hungarian, mask_intersections
+    from .evaluate import VisibilityRule, match_view
 
-    rule = rule or VisibilityRule()
-    h, w = det.image_size
-    gts = list(view.gts)
-    true = np.array([rule.is_true(g, h, w) for g in gts], bool)
-    centers = np.array([g.center_px for g in gts], np.float64).reshape(-1, 2)
-    D = _scaled_dist(centers, det.centers, REF_W / w, REF_H / h)
-    st = np.zeros(len(det), np.int8)
-    for gi, di in (hungarian(D, max_cost=match_px) if D.size else []):
-        st[di] = (1 if D[gi, di] <= success_px else 3) if true[gi] else 2
-    gm = np.stack([view.flower_id_map == g.flower_id for g in gts]) if gts else np.zeros((0, h, w), bool)
-    inter, _, area = mask_intersections(gm, det.masks)
-    for di in np.flatnonzero(st == 0):
-        on_ign = inter[~true, di].sum() if (~true).any() else 0.0
-        st[di] = 2 if area[di] > 0 and on_ign >= 0.5 * area[di] else 3
-    return st
+    return match_view(det, view, rule or VisibilityRule(), success_px, match_px).det_state
 
 
 def build_verifier_samples(datasets, detector, config: VerifierConfig = VerifierConfig(),
