@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from flope.detect.types import Detections
-from flope.detect.verify import (FlowerVerifier, VerifierConfig, build_verifier_samples, default_verifier_path,
-                                 label_candidates, make_net, save_verifier, train_verifier, tune_threshold,
-                                 verifier_crops, verifier_features)
+from flope.detect.verify import (FlowerVerifier, VerifierConfig, augment_crop_offsets, build_verifier_samples,
+                                 crop_center_to_image, default_verifier_path, image_to_crop_center, label_candidates,
+                                 make_net, relabel_by_center, save_verifier, train_verifier, tune_threshold, verifier_crops,
+                                 verifier_features)
 from flope.errors import FormatError
 
 
@@ -197,3 +198,85 @@ def test_the_detectors_window_path_scores_as_the_full_masks_do(rendered):
     np.testing.assert_allclose(v.score_windows(rgb, boxes, scores, windows), v(rgb, full), atol=1e-6)
     kept = det(rgb)
     assert len(kept) == int((v(rgb, full) >= v.config.threshold).sum())
+
+
+def test_centre_offsets_locate_the_point_in_the_crop_and_follow_its_flips_and_turns():
+    """The centre head's target: a point's offset from the crop centre in crop-side units. A
+    bright pixel at that image point lies at crop pixel S/2 + offset*S; the training's flips
+    and 90-degree turns of the crop move it where augment_crop_offsets says."""
+    import torch
+
+    S = 40
+    rgb = np.zeros((120, 200, 3), np.uint8)
+    boxes = np.array([[60, 30, 100, 60], [150, 80, 190, 118]], np.float32)
+    pts = np.array([[88.0, 41.0], [160.0, 109.0]])
+    for u, v in pts.astype(int):
+        rgb[v - 1:v + 2, u - 1:u + 2] = 255                      # a 3x3 dot centred on the point
+    t = image_to_crop_center(boxes, pts, rgb.shape[:2], S, 1.5)
+    np.testing.assert_allclose(crop_center_to_image(boxes, t, rgb.shape[:2], S, 1.5), pts, atol=1e-9)
+    crops = verifier_crops(rgb, np.zeros((2, 120, 200), bool), boxes, S, 1.5)
+    for i in range(2):
+        r, c = np.unravel_index(int(crops[i, :, :, 0].astype(float).argmax()), (S, S))
+        assert abs(c - (S / 2 + t[i, 0] * S)) <= 1.0 and abs(r - (S / 2 + t[i, 1] * S)) <= 1.0
+    img = torch.zeros(1, 1, S, S)
+    r0, c0 = 7, 29
+    img[0, 0, r0, c0] = 1
+    t0 = torch.tensor([[(c0 - S / 2) / S, (r0 - S / 2) / S]])
+    for fx in (False, True):
+        for fy in (False, True):
+            for k in range(4):
+                x = img.flip(3) if fx else img
+                x = x.flip(2) if fy else x
+                r1, c1 = divmod(int(torch.rot90(x, k, (2, 3)).flatten().argmax()), S)
+                t1 = augment_crop_offsets(t0, fx, fy, k, S)[0].numpy()
+                np.testing.assert_allclose([S / 2 + t1[0] * S, S / 2 + t1[1] * S], [c1, r1], atol=1e-4)
+
+
+def test_a_centre_head_verifier_round_trips_and_its_backends_agree(tmp_path):
+    import torch
+
+    torch.manual_seed(1)
+    net = make_net(8, center_head=True).eval()
+    cfg = VerifierConfig(width=8, threshold=0.3, center_head=True)
+    p = save_verifier(net, cfg, tmp_path / "vc.pt")
+    rgb = np.random.default_rng(1).integers(0, 255, (60, 80, 3), np.uint8)
+    m = np.zeros((2, 60, 80), bool)
+    m[0, 10:20, 10:30] = m[1, 30:50, 40:60] = True
+    det = Detections(np.array([[10, 10, 30, 20], [40, 30, 60, 50]]), np.array([0.3, 0.9]), np.zeros((2, 2)), m, (60, 80))
+    a, b = FlowerVerifier.load(p, backend="onnx"), FlowerVerifier.load(p, backend="torch")
+    assert a.backend == "onnx" and b.backend == "torch" and a.has_center_head
+    (pa, ca), (pb, cb) = a.predict(rgb, det), b.predict(rgb, det)
+    assert ca.shape == (2, 2) and np.all(np.isfinite(ca))
+    np.testing.assert_allclose(pa, pb, atol=1e-5)
+    np.testing.assert_allclose(ca, cb, atol=1e-4)
+    np.testing.assert_allclose(a(rgb, det), pa)                 # __call__ is the probabilities
+    # without a head (the older checkpoints): no centres
+    q = save_verifier(make_net(8).eval(), VerifierConfig(width=8), tmp_path / "v.pt")
+    assert FlowerVerifier.load(q).predict(rgb, det)[1] is None
+
+
+def test_centre_head_training_and_the_detector_taking_its_centres(rendered):
+    from flope.dataset import BopDataset
+    from flope.detect import FlowerDetector
+
+    det = FlowerDetector(backend="onnx", threads=1, verifier=None)
+    cfg = VerifierConfig(width=8, center_head=True, threshold=0.0)
+    s = build_verifier_samples([rendered], det, cfg, max_views=2)
+    n = len(s["Y"])
+    assert s["T"].shape == (n, 2) and not np.isnan(s["T"][s["Y"]]).any()   # every success has its truth
+    assert s["side"].shape == (n,) and np.all(s["side"] > 0)
+    net = train_verifier(s, cfg, epochs=1, batch=32, log=None)
+    s2, info = relabel_by_center(s, net, cfg)
+    assert not s2["Y"][np.isnan(s["T"][:, 0])].any()              # never a success without a flower
+    assert info["successes"] == int(s2["Y"].sum()) == int(s["Y"].sum()) + info["gained"] - info["lost"]
+    ver = FlowerVerifier(net, cfg)
+    rgb = BopDataset(rendered)[0].rgb
+    with_head = FlowerDetector(backend="onnx", threads=1, verifier=ver)
+    d = with_head(rgb)
+    assert len(d) > 0
+    raw = FlowerDetector(backend="onnx", threads=1, verifier=None, conf=cfg.candidate_conf, mask_refine=False)(rgb)
+    _, centres = ver.predict(rgb, raw)                           # threshold 0: every candidate kept
+    np.testing.assert_allclose(d.centers, centres, atol=1e-3)
+    masks_own = FlowerDetector(backend="onnx", threads=1, verifier=ver, verifier_centers=False)(rgb)
+    np.testing.assert_array_equal(masks_own.boxes, d.boxes)
+    assert not np.allclose(masks_own.centers, d.centers)        # the mask's own centres

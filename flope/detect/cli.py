@@ -85,7 +85,7 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
 
 
 @app.command("train-verifier")
-def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP dataset (renders the student was trained on)."),
+def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP dataset: renders of training plants (views the student did not train on score as the student scores new views; its own renders work too)."),
                    val: Path = typer.Option(..., help="Validation BOP dataset of the TRAINING plant: picks the threshold."),
                    extra: list[Path] = typer.Option([], "--extra", help="More training BOP datasets. Repeatable."),
                    out: Path = typer.Option(Path("runs/verifier/verifier.pt"), help="Verifier checkpoint to write."),
@@ -93,6 +93,9 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
                    max_views: Optional[int] = typer.Option(None, help="Views used of each training dataset (default: all)."),
                    epochs: int = typer.Option(12), seed: int = typer.Option(0),
                    candidate_conf: float = typer.Option(0.02, help="Student score above which candidates are verified."),
+                   center_head: bool = typer.Option(True, "--center-head/--no-center-head", help="Also regress each flower's centre (the projected flower origin) from its crop; the detector then takes its centres from it."),
+                   center_weight: float = typer.Option(0.3, help="Weight of the centre loss (smooth L1 in crop pixels) beside the BCE."),
+                   relabel: bool = typer.Option(True, "--relabel/--no-relabel", help="With the centre head: relabel the candidates by its centres (success = within 20 px of the flower) and train a second time."),
                    threads: int = typer.Option(2), commit: bool = typer.Option(False, "--commit", help="Also copy to the committed verifier path."),
                    overwrite: bool = typer.Option(False, help="Replace an existing OUT.")) -> None:
     """Train the second-stage verifier on the student's own candidates (flope.detect.verify)."""
@@ -102,15 +105,15 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
     from rich.progress import Progress
 
     from .detector import FlowerDetector, _file_hash
-    from .verify import (FlowerVerifier, VerifierConfig, build_verifier_samples, default_verifier_path, save_verifier,
-                         train_verifier as train, tune_threshold)
+    from .verify import (FlowerVerifier, VerifierConfig, build_verifier_samples, default_verifier_path, relabel_by_center,
+                         save_verifier, train_verifier as train, tune_threshold)
 
     if out.exists() and not overwrite:
         _fail(FlopeError(f"{out} exists (pass --overwrite to replace it)"))
     cmd = "flope " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
         det = FlowerDetector(weights, backend="onnx", threads=threads, verifier=None)
-        cfg = VerifierConfig(candidate_conf=candidate_conf)
+        cfg = VerifierConfig(candidate_conf=candidate_conf, center_head=center_head, center_weight=center_weight)
         t0 = time.perf_counter()
         sets = [dataset, *extra]
         from ._util import open_dataset
@@ -120,6 +123,12 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
             samples = build_verifier_samples(sets, det, cfg, max_views=max_views, progress=lambda: bar.advance(task))
         console.print(f"{len(samples['Y'])} candidates, {samples['Y'].mean():.1%} successful")
         net = train(samples, cfg, epochs=epochs, seed=seed, threads=threads, log=console.print)
+        relabelled = None
+        if center_head and relabel:      # success = the head's centre within 20 px, then train again
+            samples, relabelled = relabel_by_center(samples, net, cfg)
+            console.print(f"relabelled by the centre head: {relabelled['gained']} more successes, "
+                          f"{relabelled['lost']} fewer; training again")
+            net = train(samples, cfg, epochs=epochs, seed=seed, threads=threads, log=console.print)
         ver = FlowerVerifier(net, cfg)
         with Progress(console=console) as bar:
             task = bar.add_task("threshold on validation", total=len(open_dataset(val)))
@@ -131,6 +140,7 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
         cfg.threshold = float(t["best_threshold"])
         meta = {"detector_file_hash": _file_hash(det.weights), "detector": str(det.weights.name), "command": cmd,
                 "samples": int(len(samples["Y"])), "positive_fraction": float(samples["Y"].mean()), "epochs": epochs,
+                "relabelled_by_center": relabelled,
                 "threshold_chosen_by": f"detection F1 on {val} ({t['views']} views)", "validation": t,
                 "train_seconds": round(time.perf_counter() - t0, 1)}
         save_verifier(net, cfg, out, meta)

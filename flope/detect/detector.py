@@ -331,13 +331,16 @@ class FlowerDetector:
     ``threshold`` (their score is then that probability; ``conf`` is not used). ``"auto"``
     (default): the committed verifier when ``weights`` is the student it was trained for (same
     file hash), else none; None: off; a path or a :class:`~flope.detect.verify.FlowerVerifier`.
+    ``verifier_centers``: when the verifier has a centre head, each kept flower's centre is the
+    one it regresses from its crop (the projected flower origin, which a mask's outline only
+    approximates) instead of ``center_method`` on the mask; False keeps the mask's.
     """
 
     def __init__(self, weights: str | Path | None = None, backend: str = "onnx", imgsz: int | None = None,
                  conf: float | None = None, iou: float | None = None, max_det: int = 100,
                  center_method: str = DEFAULT_CENTER_METHOD, device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None,
                  mask_refine: bool = True, refine_config: GuidedRefineConfig | None = None,
-                 verifier="auto"):
+                 verifier="auto", verifier_centers: bool = True):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.weights = Path(weights) if weights else default_weights()
@@ -356,12 +359,14 @@ class FlowerDetector:
         self.mask_refine = bool(mask_refine)
         self.refine_config = refine_config or GuidedRefineConfig()
         self.verifier = _resolve_verifier(verifier, self.weights, threads)
+        self.verifier_centers = bool(verifier_centers)
         self.last_timing: dict[str, float] = {}
 
     @classmethod
     def from_backend(cls, backend, imgsz: int = 640, conf: float = 0.25, iou: float = 0.6, max_det: int = 100,
                      center_method: str = DEFAULT_CENTER_METHOD, mask_refine: bool = True,
-                     refine_config: GuidedRefineConfig | None = None, verifier=None) -> "FlowerDetector":
+                     refine_config: GuidedRefineConfig | None = None, verifier=None,
+                     verifier_centers: bool = True) -> "FlowerDetector":
         """A detector around any callable ``x (1, 3, H, W) -> (pred, proto)`` (same layout as the
         exported network): for custom runtimes and for testing the pre/post-processing
         (``verifier``: None, a path or a FlowerVerifier; "auto" needs weights, so it means none)."""
@@ -371,6 +376,7 @@ class FlowerDetector:
         self.center_method, self.last_timing = center_method, {}
         self.mask_refine, self.refine_config = bool(mask_refine), refine_config or GuidedRefineConfig()
         self.verifier = _resolve_verifier(verifier, None, None)
+        self.verifier_centers = bool(verifier_centers)
         return self
 
     @property
@@ -406,15 +412,19 @@ class FlowerDetector:
             t3 = time.perf_counter()
             boxes, scores, windows = self._decode(pred[0], proto[0], rgb.shape[:2], x.shape[2:], pad, iou=iou)
             t4 = time.perf_counter()
+            vcenters = None
             if self.verifier is not None and len(boxes):   # before the full-image masks: only the kept get them
-                scores = self.verifier.score_windows(rgb, boxes, scores, windows)
+                scores, vcenters = self.verifier.predict_windows(rgb, boxes, scores, windows)
                 k = np.flatnonzero(scores >= self.verifier.config.threshold)
                 boxes, scores, windows = boxes[k], scores[k], [windows[j] for j in k]
+                vcenters = vcenters[k] if (vcenters is not None and self.verifier_centers) else None
             t5 = time.perf_counter()
             det = self._assemble(boxes, scores, windows, rgb.shape[:2])
             t6 = time.perf_counter()
             if self.mask_refine and len(det):
                 det = self.refine(rgb, det, copy=False)
+            if vcenters is not None and len(det):        # the verifier's centre head: the flower origin
+                det.centers = vcenters.astype(np.float64)
             t_post += (t4 - t3) + (t6 - t5)          # decoding and the full-image masks
             t_verify += t5 - t4
             t_refine += time.perf_counter() - t6

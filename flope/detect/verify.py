@@ -11,9 +11,19 @@ detection — matched to a true flower within 20 px, the evaluation's rule
 candidates at or above ``threshold`` with that probability as their score, before the guided
 mask refinement (so the refinement runs on the kept candidates only).
 
+With ``VerifierConfig.center_head`` the same network also regresses where the flower's centre
+(``GtFlower.center_px``, the projected flower origin: the top of the pistil dome) lies in the
+crop, and the detector takes each kept flower's 2D centre from it instead of from its mask's
+outline. The outline only approximates that point: a petal hidden by a leaf, two touching
+flowers under one mask, or an oblique flower's raised pistil move the outline's centre off it,
+while the crop still shows the pistil.
+
 - :func:`verifier_crops`, :func:`verifier_features`: the inputs, batch-first.
 - :func:`make_net`: four 3×3 conv blocks (width 16-32-64-64) → global pool, concatenated with
-  the three features → 64 → 1 logit (~65 k parameters).
+  the three features → 64 → 1 logit (~65 k parameters), plus 2 centre offsets with the head.
+- :func:`image_to_crop_center`, :func:`crop_center_to_image`: a point's offset from a crop's
+  centre in units of the crop's side (the head's output), and back to image pixels;
+  :func:`augment_crop_offsets` carries offsets through the training's flips and turns.
 - :class:`FlowerVerifier`: load a checkpoint (``torch.load(weights_only=True)``) and score, on
   ONNX Runtime (the ``.onnx`` twin :func:`save_verifier` writes) or PyTorch.
 - :func:`build_verifier_samples`, :func:`train_verifier`: the training data (candidates of the
@@ -41,19 +51,67 @@ from .types import Detections
 FORMAT = "flope.verifier/1"
 N_FEATURES = 3
 REF_WIDTH = 1280   # the verifier's area inputs are in pixels of an image this wide
+REF_W_EVAL = 1280  # the evaluation's pixel distances are in pixels of a 1280 × 720 frame
 
 
 @dataclass
 class VerifierConfig:
     """``crop_size`` px square crops at ``crop_scale`` × the box's long side; ``width`` of the
     first conv block; the student's candidates above ``candidate_conf`` are verified and those
-    with probability >= ``threshold`` kept."""
+    with probability >= ``threshold`` kept. ``center_head``: the network also regresses the
+    flower's centre in the crop (trained with ``center_weight`` × its smooth-L1 loss in crop
+    pixels beside the BCE)."""
 
     crop_size: int = 40
     crop_scale: float = 1.5
     width: int = 16
     candidate_conf: float = 0.02
     threshold: float = 0.4
+    center_head: bool = False
+    center_weight: float = 0.3
+
+
+def crop_center_to_image(boxes: np.ndarray, offsets: np.ndarray, image_hw: tuple[int, int], size: int = 40,
+                         scale: float = 1.5) -> np.ndarray:
+    """(N, 2) ``(u, v)`` image pixels (pixel-centre convention) of centre-head ``offsets`` (N, 2):
+    offsets from the crop's centre (where the box centre lies) in units of the crop's side, in
+    the crop of :func:`verifier_crops` for each box. The inverse of :func:`image_to_crop_center`."""
+    H, W = image_hw
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    out = np.zeros((len(b), 2))
+    for i, box in enumerate(b):
+        _, half, cx, cy, _ = _crop_region(box, size, scale, H, W)
+        out[i] = (cx + offsets[i, 0] * 2.0 * half, cy + offsets[i, 1] * 2.0 * half)
+    return out
+
+
+def image_to_crop_center(boxes: np.ndarray, points_uv: np.ndarray, image_hw: tuple[int, int], size: int = 40,
+                         scale: float = 1.5) -> np.ndarray:
+    """(N, 2) offsets, in units of the crop's side, of image points ``(u, v)`` from each box's crop
+    centre: the centre head's training target (the true flower centre ``GtFlower.center_px``)."""
+    H, W = image_hw
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    pts = np.asarray(points_uv, np.float64).reshape(-1, 2)
+    out = np.zeros((len(b), 2))
+    for i, box in enumerate(b):
+        _, half, cx, cy, _ = _crop_region(box, size, scale, H, W)
+        out[i] = ((pts[i, 0] - cx) / (2.0 * half), (pts[i, 1] - cy) / (2.0 * half))
+    return out
+
+
+def augment_crop_offsets(t, flip_x: bool, flip_y: bool, k: int, size: int):
+    """Centre-head targets ``t`` (N, 2) ``(u, v)`` (crop-side units about crop pixel ``size / 2``)
+    carried through ``x.flip(3)`` (``flip_x``), ``x.flip(2)`` (``flip_y``) and then
+    ``torch.rot90(x, k, (2, 3))`` of the crops: a flip maps crop pixel ``c`` to ``size - 1 - c``."""
+    torch = _torch()
+    u, v = t[:, 0].clone(), t[:, 1].clone()
+    if flip_x:
+        u = -u - 1.0 / size
+    if flip_y:
+        v = -v - 1.0 / size
+    for _ in range(int(k) % 4):   # rot90 on (2, 3): crop pixel (row r, col c) goes to (size - 1 - c, r)
+        u, v = v, -u - 1.0 / size
+    return torch.stack([u, v], 1)
 
 
 def _crop_region(box, size: int, scale: float, H: int, W: int):
@@ -135,8 +193,10 @@ def _torch():
     return torch
 
 
-def make_net(width: int = 16):
-    """The verifier network (see the module doc); input (N, 4, S, S) in [0, 1] and (N, 3)."""
+def make_net(width: int = 16, center_head: bool = False):
+    """The verifier network (see the module doc); input (N, 4, S, S) in [0, 1] and (N, 3). Output:
+    (N,) logits, or with ``center_head`` a tuple of those and (N, 2) flower-centre offsets in the
+    crop (crop-side units about its centre pixel ``S / 2``; :func:`crop_center_to_image`)."""
     torch = _torch()
     nn = torch.nn
 
@@ -144,16 +204,19 @@ def make_net(width: int = 16):
         return nn.Sequential(nn.Conv2d(a, b, 3, padding=1, bias=False), nn.BatchNorm2d(b), nn.ReLU(inplace=True))
 
     class VerifierNet(nn.Module):
-        def __init__(self, w: int):
+        def __init__(self, w: int, center_head: bool):
             super().__init__()
+            self.center_head = center_head
             self.f = nn.Sequential(blk(4, w), nn.MaxPool2d(2), blk(w, 2 * w), nn.MaxPool2d(2), blk(2 * w, 4 * w),
                                    nn.MaxPool2d(2), blk(4 * w, 4 * w), nn.AdaptiveAvgPool2d(1), nn.Flatten())
-            self.h = nn.Sequential(nn.Linear(4 * w + N_FEATURES, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
+            self.h = nn.Sequential(nn.Linear(4 * w + N_FEATURES, 64), nn.ReLU(inplace=True),
+                                   nn.Linear(64, 3 if center_head else 1))
 
         def forward(self, x, f):
-            return self.h(torch.cat([self.f(x), f], 1))[:, 0]
+            o = self.h(torch.cat([self.f(x), f], 1))
+            return (o[:, 0], o[:, 1:]) if self.center_head else o[:, 0]
 
-    return VerifierNet(int(width))
+    return VerifierNet(int(width), bool(center_head))
 
 
 def _to_tensor(crops: np.ndarray):
@@ -199,7 +262,7 @@ class FlowerVerifier:
             cfg = VerifierConfig(**ck["config"])
         except (KeyError, TypeError) as e:
             raise FormatError(p, "config", f"not a VerifierConfig: {e}") from None
-        net = make_net(cfg.width)
+        net = make_net(cfg.width, cfg.center_head)
         try:
             net.load_state_dict(ck["state_dict"])
         except (KeyError, RuntimeError) as e:
@@ -217,34 +280,59 @@ class FlowerVerifier:
             session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
         return cls(net, cfg, json.loads(ck.get("meta", "{}")), p, session)
 
+    @property
+    def has_center_head(self) -> bool:
+        """Whether the network also regresses each flower's centre (``config.center_head``)."""
+        return bool(self.config.center_head)
+
     def __call__(self, rgb: np.ndarray, det: Detections) -> np.ndarray:
+        return self.predict(rgb, det)[0]
+
+    def predict(self, rgb: np.ndarray, det: Detections) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(probabilities (N,), centres (N, 2) image px or None without a centre head)`` of
+        ``det``'s candidates on ``rgb``."""
         if len(det) == 0:
-            return np.zeros(0, np.float32)
+            return np.zeros(0, np.float32), (np.zeros((0, 2)) if self.has_center_head else None)
         c = self.config
-        return self.score(verifier_crops(rgb, det.masks, det.boxes, c.crop_size, c.crop_scale),
-                          verifier_features(det.boxes, det.scores, det.masks))
+        p, t = self.predict_prepared(verifier_crops(rgb, det.masks, det.boxes, c.crop_size, c.crop_scale),
+                                     verifier_features(det.boxes, det.scores, det.masks))
+        return p, None if t is None else crop_center_to_image(det.boxes, t, det.image_size, c.crop_size, c.crop_scale)
 
     def score_windows(self, rgb: np.ndarray, boxes: np.ndarray, scores: np.ndarray, windows) -> np.ndarray:
         """Probabilities from box-window masks ``(u0, v0, mask)`` (the detector's path: no
         full-image mask is made for a candidate it rejects). Same values as ``__call__``."""
+        return self.predict_windows(rgb, boxes, scores, windows)[0]
+
+    def predict_windows(self, rgb: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+                        windows) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`predict` from box-window masks (see :meth:`score_windows`)."""
+        H, W = np.asarray(rgb).shape[:2]
         if len(boxes) == 0:
-            return np.zeros(0, np.float32)
+            return np.zeros(0, np.float32), (np.zeros((0, 2)) if self.has_center_head else None)
         c = self.config
         npx = [np.count_nonzero(m) for _, _, m in windows]
-        return self.score(crops_from_windows(rgb, boxes, windows, c.crop_size, c.crop_scale),
-                          features_from_windows(boxes, scores, npx, np.asarray(rgb).shape[1]))
+        p, t = self.predict_prepared(crops_from_windows(rgb, boxes, windows, c.crop_size, c.crop_scale),
+                                     features_from_windows(boxes, scores, npx, W))
+        return p, None if t is None else crop_center_to_image(boxes, t, (H, W), c.crop_size, c.crop_scale)
 
     def score(self, crops: np.ndarray, f: np.ndarray) -> np.ndarray:
         """The network on prepared inputs: (N, S, S, 4) uint8 crops and (N, 3) features."""
+        return self.predict_prepared(crops, f)[0]
+
+    def predict_prepared(self, crops: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(probabilities (N,), centre offsets (N, 2) in crop-side units or None)`` of prepared inputs."""
         if len(crops) == 0:
-            return np.zeros(0, np.float32)
+            return np.zeros(0, np.float32), (np.zeros((0, 2)) if self.has_center_head else None)
         if self.session is not None:
             x = np.ascontiguousarray(crops.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1 / 255)
-            logit = self.session.run(None, {"crops": x, "features": f})[0]
-            return (1.0 / (1.0 + np.exp(-logit.astype(np.float64)))).astype(np.float32)
+            outs = self.session.run(None, {"crops": x, "features": f})
+            logit, t = outs[0], (outs[1].astype(np.float64) if self.has_center_head else None)
+            return (1.0 / (1.0 + np.exp(-logit.astype(np.float64)))).astype(np.float32), t
         torch = _torch()
         with torch.no_grad():
-            return torch.sigmoid(self.net(_to_tensor(crops), torch.from_numpy(f))).numpy().astype(np.float32)
+            o = self.net(_to_tensor(crops), torch.from_numpy(f))
+        logit, t = o if self.has_center_head else (o, None)
+        return torch.sigmoid(logit).numpy().astype(np.float32), None if t is None else t.numpy().astype(np.float64)
 
     def save(self, path: str | Path) -> Path:
         return save_verifier(self.net, self.config, path, self.meta)
@@ -252,7 +340,8 @@ class FlowerVerifier:
 
 def export_verifier_onnx(net, config: VerifierConfig, path: str | Path) -> Path:
     """The network as ONNX (opset 17, dynamic batch): inputs ``crops`` (N, 4, S, S) float in [0, 1]
-    and ``features`` (N, 3), output ``logit`` (N,). Written atomically."""
+    and ``features`` (N, 3), outputs ``logit`` (N,) and, with ``config.center_head``, ``center``
+    (N, 2). Written atomically."""
     import io
 
     torch = _torch()
@@ -261,7 +350,9 @@ def export_verifier_onnx(net, config: VerifierConfig, path: str | Path) -> Path:
     net = net.eval()
     with torch.no_grad():
         torch.onnx.export(net, (torch.zeros(2, 4, S, S), torch.zeros(2, N_FEATURES)), buf, input_names=["crops", "features"],
-                          output_names=["logit"], dynamic_axes={"crops": {0: "n"}, "features": {0: "n"}, "logit": {0: "n"}},
+                          output_names=["logit", "center"] if config.center_head else ["logit"],
+                          dynamic_axes={"crops": {0: "n"}, "features": {0: "n"}, "logit": {0: "n"}, "center": {0: "n"}}
+                          if config.center_head else {"crops": {0: "n"}, "features": {0: "n"}, "logit": {0: "n"}},
                           opset_version=17, dynamo=False)
     p = Path(path)
     write_bytes_atomic(p, buf.getvalue())
@@ -298,15 +389,20 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
                            max_views: int | None = None, progress=None) -> dict:
     """Candidates of ``detector`` (a :class:`FlowerDetector`; run at ``config.candidate_conf``
     with raw masks) on every view of ``datasets`` (BOP paths or datasets; ``max_views`` each):
-    ``{"X": (N, S, S, 4) uint8, "F": (N, 3) float32, "Y": (N,) bool}``. The label is the
-    evaluation's verdict on the candidate *after* the mask refinement (as it will be reported);
-    neutral candidates are left out."""
+    ``{"X": (N, S, S, 4) uint8, "F": (N, 3) float32, "Y": (N,) bool, "T": (N, 2) float32}``. The
+    label is the evaluation's verdict on the candidate *after* the mask refinement (as it will be
+    reported); neutral candidates are left out. ``T``: the centre head's target, the true centre
+    of the flower the evaluation matched the candidate to (:func:`image_to_crop_center`), NaN
+    for a candidate matched to none; ``side``: each crop's side in pixels of the evaluation's
+    1280 × 720 frame (for :func:`relabel_by_center`)."""
     from ._util import open_dataset
+    from .evaluate import VisibilityRule, match_view
 
     conf0, refine0 = detector.conf, detector.mask_refine
     ver0 = getattr(detector, "verifier", None)
     detector.conf, detector.mask_refine, detector.verifier = config.candidate_conf, False, None
-    X, F, Y = [], [], []
+    X, F, Y, T, side = [], [], [], [], []
+    rule = VisibilityRule()
     try:
         for ds in datasets:
             ds = open_dataset(ds)
@@ -315,13 +411,23 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
                 v = ds[i]
                 d = detector.detect(v.rgb)
                 if len(d):
-                    st = label_candidates(detector.refine(v.rgb, d), v)
+                    vm = match_view(detector.refine(v.rgb, d), v, rule)
+                    st = vm.det_state
                     k = np.flatnonzero(st != 2)
                     if len(k):
                         dd = d.select(k)
                         X.append(verifier_crops(v.rgb, dd.masks, dd.boxes, config.crop_size, config.crop_scale))
                         F.append(verifier_features(dd.boxes, dd.scores, dd.masks))
                         Y.append(st[k] == 1)
+                        truth = np.full((len(d), 2), np.nan)
+                        for gi, di in vm.pairs:
+                            if vm.true[gi]:
+                                truth[di] = vm.gts[gi].center_px
+                        T.append(image_to_crop_center(dd.boxes, truth[k], d.image_size, config.crop_size,
+                                                      config.crop_scale).astype(np.float32))
+                        H, W = d.image_size
+                        side.append(np.array([2.0 * _crop_region(b, config.crop_size, config.crop_scale, H, W)[1]
+                                              * REF_W_EVAL / W for b in dd.boxes], np.float32))
                 if progress is not None:
                     progress()
     finally:
@@ -329,14 +435,41 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
     S = config.crop_size
     return {"X": np.concatenate(X) if X else np.zeros((0, S, S, 4), np.uint8),
             "F": np.concatenate(F) if F else np.zeros((0, N_FEATURES), np.float32),
-            "Y": np.concatenate(Y) if Y else np.zeros(0, bool)}
+            "Y": np.concatenate(Y) if Y else np.zeros(0, bool),
+            "T": np.concatenate(T) if T else np.zeros((0, 2), np.float32),
+            "side": np.concatenate(side) if side else np.zeros(0, np.float32)}
+
+
+def relabel_by_center(samples: dict, net, config: VerifierConfig, success_px: float = 20.0,
+                      batch: int = 2048) -> tuple[dict, dict]:
+    """The samples relabelled for a detector that takes its centres from the centre head: a
+    candidate is a success when it was matched to a true flower and ``net``'s centre lies within
+    ``success_px`` of that flower's centre (pixels of the 1280 × 720 frame), whatever its mask's
+    centre did. Returns ``(samples with the new "Y", {"gained", "lost", "successes"})``."""
+    torch = _torch()
+    T = np.asarray(samples["T"], np.float64)
+    off = []
+    net = net.eval()
+    with torch.no_grad():
+        for i in range(0, len(T), batch):
+            o = net(_to_tensor(np.asarray(samples["X"][i:i + batch], np.uint8)),
+                    torch.from_numpy(np.asarray(samples["F"][i:i + batch], np.float32)))
+            off.append(o[1].numpy().astype(np.float64))
+    off = np.concatenate(off) if off else np.zeros((0, 2))
+    err = np.linalg.norm(off - T, axis=1) * np.asarray(samples["side"], np.float64)
+    y_old = np.asarray(samples["Y"], bool)
+    y = ~np.isnan(T[:, 0]) & (np.nan_to_num(err, nan=np.inf) <= success_px)
+    return {**samples, "Y": y}, {"gained": int((y & ~y_old).sum()), "lost": int((y_old & ~y).sum()),
+                                 "successes": int(y.sum())}
 
 
 def train_verifier(samples: dict, config: VerifierConfig = VerifierConfig(), epochs: int = 12, batch: int = 256,
                    lr: float = 2e-3, seed: int = 0, threads: int | None = None, log=print):
     """Train :func:`make_net` on ``samples`` (:func:`build_verifier_samples`) with BCE, AdamW and
     a one-cycle schedule; augmentation: flips, 90° turns (a flower is radially symmetric) and
-    brightness. Returns the network in eval mode."""
+    brightness. With ``config.center_head``, plus ``config.center_weight`` × a smooth-L1 loss (in
+    crop pixels) of the centre offsets of the candidates matched to a true flower (``samples["T"]``,
+    carried through the same flips and turns). Returns the network in eval mode."""
     torch = _torch()
     if threads:
         torch.set_num_threads(int(threads))
@@ -347,7 +480,15 @@ def train_verifier(samples: dict, config: VerifierConfig = VerifierConfig(), epo
         raise ValueError("verifier samples need both successful and false candidates")
     X = _to_tensor(np.asarray(samples["X"], np.uint8))
     Fe = torch.from_numpy(np.asarray(samples["F"], np.float32))
-    net = make_net(config.width)
+    head = bool(config.center_head)
+    if head:
+        if "T" not in samples or len(samples["T"]) != len(Y):
+            raise ValueError("a centre head needs the samples' centre targets T (build_verifier_samples)")
+        T_all = np.asarray(samples["T"], np.float32)
+        Tt = torch.from_numpy(np.nan_to_num(T_all, nan=0.0))
+        Mt = torch.from_numpy(~np.isnan(T_all[:, 0]))
+    S = float(config.crop_size)
+    net = make_net(config.width, head)
     opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
     steps = epochs * ((len(Y) + batch - 1) // batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
@@ -359,14 +500,24 @@ def train_verifier(samples: dict, config: VerifierConfig = VerifierConfig(), epo
         for i in range(0, len(Y), batch):
             idx = perm[i:i + batch]
             x = X[idx]
-            if rng.random() < 0.5:
+            fx, fy = bool(rng.random() < 0.5), bool(rng.random() < 0.5)
+            if fx:
                 x = x.flip(3)
-            if rng.random() < 0.5:
+            if fy:
                 x = x.flip(2)
-            x = torch.rot90(x, int(rng.integers(4)), (2, 3))
+            k = int(rng.integers(4))
+            x = torch.rot90(x, k, (2, 3))
             gain = torch.from_numpy(rng.uniform(0.8, 1.2, (len(x), 1, 1, 1)).astype(np.float32))
             x = torch.cat([(x[:, :3] * gain).clamp_(0, 1), x[:, 3:]], 1)
-            loss = lossf(net(x, Fe[idx]), Y[idx])
+            if head:
+                logit, off = net(x, Fe[idx])
+                loss = lossf(logit, Y[idx])
+                m = Mt[idx]
+                if bool(m.any()):
+                    t = augment_crop_offsets(Tt[idx], fx, fy, k, int(S))
+                    loss = loss + float(config.center_weight) * torch.nn.functional.smooth_l1_loss(off[m] * S, t[m] * S)
+            else:
+                loss = lossf(net(x, Fe[idx]), Y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -378,12 +529,12 @@ def train_verifier(samples: dict, config: VerifierConfig = VerifierConfig(), epo
 
 
 def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tuple(np.round(np.arange(0.05, 0.951, 0.05), 2)),
-                   max_views: int | None = None, rule=None, progress=None) -> dict:
+                   max_views: int | None = None, rule=None, progress=None, use_centers: bool = True) -> dict:
     """The verifier's ``threshold`` by detection F1 (success rate and precision, the evaluation's
     matching after the mask refinement) on ``dataset`` — a validation render of the *training*
     plant, never the held-out test plant. The network runs once per view at the verifier's
     ``candidate_conf`` with raw masks; the verifier scores those (as in ``detect``), each threshold
-    keeps its share, refined. Returns ``{"best_threshold", "by_threshold": {t: {success_rate,
+    keeps its share, refined, with the centre head's centres when it has one (and ``use_centers``). Returns ``{"best_threshold", "by_threshold": {t: {success_rate,
     precision, f1}}, "student_only": the same rates for the student's own score threshold,
     "views"}``."""
     from ._util import open_dataset
@@ -410,9 +561,11 @@ def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tup
             n_true += sum(rule.is_true(g, h, w) for g in v.gts)
             raw = detector.detect(v.rgb)
             if len(raw):
-                p = verifier(v.rgb, raw)
+                p, centers = verifier.predict(v.rgb, raw)
                 refined = detector.refine(v.rgb, raw) if saved[1] else raw
                 add(base, refined.select(np.flatnonzero(refined.scores > saved[0])), v)
+                if centers is not None and use_centers:
+                    refined = Detections(refined.boxes, refined.scores, centers, refined.masks, refined.image_size)
                 for t, c in counts.items():
                     add(c, refined.select(np.flatnonzero(p >= t)), v)
             if progress is not None:
