@@ -10,8 +10,9 @@
   its masks refined on the image's colour edges by the guided filter (:mod:`.mask_refine`:
   :func:`refine_masks_guided`, :func:`guided_filter_rgb` and its slow twin).
 - Second stage (:mod:`.verify`): :class:`FlowerVerifier`, a tiny CNN that rescores the
-  student's low-score candidates (on by default behind the committed student);
-  :func:`build_verifier_samples`, :func:`train_verifier`, :func:`tune_threshold`.
+  student's low-score candidates and regresses each kept flower's centre (on by default behind
+  the committed student); :func:`build_verifier_samples`, :func:`train_verifier`,
+  :func:`relabel_by_center`, :func:`tune_threshold`.
 - Measurement (:mod:`.evaluate`): :func:`evaluate_detectors` (detection error, success rate,
   precision, recall, mask mAP, DICE), :func:`compare_center_methods`.
 
@@ -32,7 +33,7 @@ _LAZY = {
     "refine_masks_guided": "mask_refine", "refine_mask_guided": "mask_refine", "guided_filter_rgb": "mask_refine",
     "guided_filter_rgb_reference": "mask_refine", "GuidedRefineConfig": "mask_refine",
     "FlowerVerifier": "verify", "VerifierConfig": "verify", "build_verifier_samples": "verify",
-    "train_verifier": "verify", "tune_threshold": "verify",
+    "train_verifier": "verify", "tune_threshold": "verify", "relabel_by_center": "verify",
 }
 
 __all__ = ["Detections", "CENTER_METHODS", "DEFAULT_CENTER_METHOD", "mask_center", "mask_centers", *_LAZY]
