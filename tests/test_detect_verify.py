@@ -212,8 +212,8 @@ def test_centre_offsets_locate_the_point_in_the_crop_and_follow_its_flips_and_tu
     pts = np.array([[88.0, 41.0], [160.0, 109.0]])
     for u, v in pts.astype(int):
         rgb[v - 1:v + 2, u - 1:u + 2] = 255                      # a 3x3 dot centred on the point
-    t = image_to_crop_center(boxes, pts, rgb.shape[:2], S, 1.5)
-    np.testing.assert_allclose(crop_center_to_image(boxes, t, rgb.shape[:2], S, 1.5), pts, atol=1e-9)
+    t = image_to_crop_center(boxes, pts, 1.5)
+    np.testing.assert_allclose(crop_center_to_image(boxes, t, 1.5), pts, atol=1e-9)
     crops = verifier_crops(rgb, np.zeros((2, 120, 200), bool), boxes, S, 1.5)
     for i in range(2):
         r, c = np.unravel_index(int(crops[i, :, :, 0].astype(float).argmax()), (S, S))

@@ -21,8 +21,9 @@ while the crop still shows the pistil.
 - :func:`verifier_crops`, :func:`verifier_features`: the inputs, batch-first.
 - :func:`make_net`: four 3×3 conv blocks (width 16-32-64-64) → global pool, concatenated with
   the three features → 64 → 1 logit (~65 k parameters), plus 2 centre offsets with the head.
-- :func:`image_to_crop_center`, :func:`crop_center_to_image`: a point's offset from a crop's
-  centre in units of the crop's side (the head's output), and back to image pixels;
+- :func:`crop_frames`: each crop's centre and side; :func:`image_to_crop_center`,
+  :func:`crop_center_to_image`: a point's offset from a crop's centre in units of the crop's
+  side (the head's output), and back to image pixels;
   :func:`augment_crop_offsets` carries offsets through the training's flips and turns.
 - :class:`FlowerVerifier`: load a checkpoint (``torch.load(weights_only=True)``) and score, on
   ONNX Runtime (the ``.onnx`` twin :func:`save_verifier` writes) or PyTorch.
@@ -51,7 +52,6 @@ from .types import Detections
 FORMAT = "flope.verifier/1"
 N_FEATURES = 3
 REF_WIDTH = 1280   # the verifier's area inputs are in pixels of an image this wide
-REF_W_EVAL = 1280  # the evaluation's pixel distances are in pixels of a 1280 × 720 frame
 
 
 @dataclass
@@ -71,32 +71,27 @@ class VerifierConfig:
     center_weight: float = 0.3
 
 
-def crop_center_to_image(boxes: np.ndarray, offsets: np.ndarray, image_hw: tuple[int, int], size: int = 40,
-                         scale: float = 1.5) -> np.ndarray:
+def crop_frames(boxes: np.ndarray, scale: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Each box's crop (:func:`verifier_crops`): its centre ``(u, v)`` (N, 2), the box centre, and
+    its side (N,) in image pixels, ``scale`` × the box's long side + 2 px."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    centre = np.stack([(b[:, 0] + b[:, 2]) / 2.0, (b[:, 1] + b[:, 3]) / 2.0], 1)
+    return centre, np.maximum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) * scale + 2.0
+
+
+def crop_center_to_image(boxes: np.ndarray, offsets: np.ndarray, scale: float = 1.5) -> np.ndarray:
     """(N, 2) ``(u, v)`` image pixels (pixel-centre convention) of centre-head ``offsets`` (N, 2):
     offsets from the crop's centre (where the box centre lies) in units of the crop's side, in
     the crop of :func:`verifier_crops` for each box. The inverse of :func:`image_to_crop_center`."""
-    H, W = image_hw
-    b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    out = np.zeros((len(b), 2))
-    for i, box in enumerate(b):
-        _, half, cx, cy, _ = _crop_region(box, size, scale, H, W)
-        out[i] = (cx + offsets[i, 0] * 2.0 * half, cy + offsets[i, 1] * 2.0 * half)
-    return out
+    centre, side = crop_frames(boxes, scale)
+    return centre + np.asarray(offsets, np.float64).reshape(-1, 2) * side[:, None]
 
 
-def image_to_crop_center(boxes: np.ndarray, points_uv: np.ndarray, image_hw: tuple[int, int], size: int = 40,
-                         scale: float = 1.5) -> np.ndarray:
+def image_to_crop_center(boxes: np.ndarray, points_uv: np.ndarray, scale: float = 1.5) -> np.ndarray:
     """(N, 2) offsets, in units of the crop's side, of image points ``(u, v)`` from each box's crop
     centre: the centre head's training target (the true flower centre ``GtFlower.center_px``)."""
-    H, W = image_hw
-    b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    pts = np.asarray(points_uv, np.float64).reshape(-1, 2)
-    out = np.zeros((len(b), 2))
-    for i, box in enumerate(b):
-        _, half, cx, cy, _ = _crop_region(box, size, scale, H, W)
-        out[i] = ((pts[i, 0] - cx) / (2.0 * half), (pts[i, 1] - cy) / (2.0 * half))
-    return out
+    centre, side = crop_frames(boxes, scale)
+    return (np.asarray(points_uv, np.float64).reshape(-1, 2) - centre) / side[:, None]
 
 
 def augment_crop_offsets(t, flip_x: bool, flip_y: bool, k: int, size: int):
@@ -115,10 +110,10 @@ def augment_crop_offsets(t, flip_x: bool, flip_y: bool, k: int, size: int):
 
 
 def _crop_region(box, size: int, scale: float, H: int, W: int):
-    """The crop's affine scale ``a`` and centre, and the image window ``(u0, v0, u1, v1)`` it reads."""
-    x1, y1, x2, y2 = (float(v) for v in box)
-    cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
-    half = max(x2 - x1, y2 - y1) * scale / 2.0 + 1.0
+    """The crop's affine scale ``a``, half side and centre (:func:`crop_frames`), and the image
+    window ``(u0, v0, u1, v1)`` it reads."""
+    (c,), (side,) = crop_frames(box, scale)
+    cx, cy, half = float(c[0]), float(c[1]), float(side) / 2.0
     u0, v0 = int(max(np.floor(cx - half) - 1, 0)), int(max(np.floor(cy - half) - 1, 0))
     u1, v1 = int(min(np.ceil(cx + half) + 2, W)), int(min(np.ceil(cy + half) + 2, H))
     return size / (2.0 * half), half, cx, cy, (u0, v0, u1, v1)
@@ -296,7 +291,7 @@ class FlowerVerifier:
         c = self.config
         p, t = self.predict_prepared(verifier_crops(rgb, det.masks, det.boxes, c.crop_size, c.crop_scale),
                                      verifier_features(det.boxes, det.scores, det.masks))
-        return p, None if t is None else crop_center_to_image(det.boxes, t, det.image_size, c.crop_size, c.crop_scale)
+        return p, None if t is None else crop_center_to_image(det.boxes, t, c.crop_scale)
 
     def score_windows(self, rgb: np.ndarray, boxes: np.ndarray, scores: np.ndarray, windows) -> np.ndarray:
         """Probabilities from box-window masks ``(u0, v0, mask)`` (the detector's path: no
@@ -306,14 +301,13 @@ class FlowerVerifier:
     def predict_windows(self, rgb: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
                         windows) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`predict` from box-window masks (see :meth:`score_windows`)."""
-        H, W = np.asarray(rgb).shape[:2]
         if len(boxes) == 0:
             return np.zeros(0, np.float32), (np.zeros((0, 2)) if self.has_center_head else None)
         c = self.config
         npx = [np.count_nonzero(m) for _, _, m in windows]
         p, t = self.predict_prepared(crops_from_windows(rgb, boxes, windows, c.crop_size, c.crop_scale),
-                                     features_from_windows(boxes, scores, npx, W))
-        return p, None if t is None else crop_center_to_image(boxes, t, (H, W), c.crop_size, c.crop_scale)
+                                     features_from_windows(boxes, scores, npx, np.asarray(rgb).shape[1]))
+        return p, None if t is None else crop_center_to_image(boxes, t, c.crop_scale)
 
     def score(self, crops: np.ndarray, f: np.ndarray) -> np.ndarray:
         """The network on prepared inputs: (N, S, S, 4) uint8 crops and (N, 3) features."""
@@ -396,7 +390,7 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
     for a candidate matched to none; ``side``: each crop's side in pixels of the evaluation's
     1280 × 720 frame (for :func:`relabel_by_center`)."""
     from ._util import open_dataset
-    from .evaluate import VisibilityRule, match_view
+    from .evaluate import REF_W, VisibilityRule, match_view
 
     conf0, refine0 = detector.conf, detector.mask_refine
     ver0 = getattr(detector, "verifier", None)
@@ -423,11 +417,9 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
                         for gi, di in vm.pairs:
                             if vm.true[gi]:
                                 truth[di] = vm.gts[gi].center_px
-                        T.append(image_to_crop_center(dd.boxes, truth[k], d.image_size, config.crop_size,
-                                                      config.crop_scale).astype(np.float32))
-                        H, W = d.image_size
-                        side.append(np.array([2.0 * _crop_region(b, config.crop_size, config.crop_scale, H, W)[1]
-                                              * REF_W_EVAL / W for b in dd.boxes], np.float32))
+                        T.append(image_to_crop_center(dd.boxes, truth[k], config.crop_scale).astype(np.float32))
+                        side.append((crop_frames(dd.boxes, config.crop_scale)[1] * REF_W / d.image_size[1])
+                                    .astype(np.float32))
                 if progress is not None:
                     progress()
     finally:
@@ -446,15 +438,10 @@ def relabel_by_center(samples: dict, net, config: VerifierConfig, success_px: fl
     candidate is a success when it was matched to a true flower and ``net``'s centre lies within
     ``success_px`` of that flower's centre (pixels of the 1280 × 720 frame), whatever its mask's
     centre did. Returns ``(samples with the new "Y", {"gained", "lost", "successes"})``."""
-    torch = _torch()
     T = np.asarray(samples["T"], np.float64)
-    off = []
-    net = net.eval()
-    with torch.no_grad():
-        for i in range(0, len(T), batch):
-            o = net(_to_tensor(np.asarray(samples["X"][i:i + batch], np.uint8)),
-                    torch.from_numpy(np.asarray(samples["F"][i:i + batch], np.float32)))
-            off.append(o[1].numpy().astype(np.float64))
+    ver = FlowerVerifier(net, config)         # PyTorch, eval mode, no gradients
+    off = [ver.predict_prepared(np.asarray(samples["X"][i:i + batch], np.uint8),
+                                np.asarray(samples["F"][i:i + batch], np.float32))[1] for i in range(0, len(T), batch)]
     off = np.concatenate(off) if off else np.zeros((0, 2))
     err = np.linalg.norm(off - T, axis=1) * np.asarray(samples["side"], np.float64)
     y_old = np.asarray(samples["Y"], bool)
