@@ -42,6 +42,7 @@ def _mount() -> None:
 
     train_app.command("detector")(detect_cli.train_detector)
     train_app.command("verifier")(detect_cli.train_verifier)
+    train_app.command("masknet")(detect_cli.train_masknet)
     eval_app.command("detector")(detect_cli.eval_detector)
     from .estimator import cli as estimator_cli
     from .pose import cli as pose_cli

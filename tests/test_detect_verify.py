@@ -171,7 +171,7 @@ def test_onnx_and_torch_verifiers_agree(rendered):
     from flope.dataset import BopDataset
     from flope.detect import FlowerDetector
 
-    det = FlowerDetector(backend="onnx", threads=1, verifier=None, conf=0.02, mask_refine=False)
+    det = FlowerDetector(backend="onnx", threads=1, verifier=None, conf=0.02, mask_refine=False, mask_net=None)
     v = BopDataset(rendered)[1]
     d = det(v.rgb)
     assert len(d) > 0
@@ -274,7 +274,8 @@ def test_centre_head_training_and_the_detector_taking_its_centres(rendered):
     with_head = FlowerDetector(backend="onnx", threads=1, verifier=ver)
     d = with_head(rgb)
     assert len(d) > 0
-    raw = FlowerDetector(backend="onnx", threads=1, verifier=None, conf=cfg.candidate_conf, mask_refine=False)(rgb)
+    raw = FlowerDetector(backend="onnx", threads=1, verifier=None, conf=cfg.candidate_conf, mask_refine=False,
+                         mask_net=None)(rgb)
     _, centres = ver.predict(rgb, raw)                           # threshold 0: every candidate kept
     np.testing.assert_allclose(d.centers, centres, atol=1e-3)
     masks_own = FlowerDetector(backend="onnx", threads=1, verifier=ver, verifier_centers=False)(rgb)

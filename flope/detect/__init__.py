@@ -12,7 +12,9 @@
 - Second stage (:mod:`.verify`): :class:`FlowerVerifier`, a tiny CNN that rescores the
   student's low-score candidates and regresses each kept flower's centre (on by default behind
   the committed student); :func:`build_verifier_samples`, :func:`train_verifier`,
-  :func:`relabel_by_center`, :func:`tune_threshold`.
+  :func:`relabel_by_center`, :func:`tune_threshold`. (:mod:`.mask_net`): :class:`FlowerMaskNet`,
+  a tiny U-Net that redraws each kept flower's mask from its crop (on by default behind the
+  committed student when its checkpoint matches); :func:`build_mask_samples`, :func:`train_mask_net`.
 - Measurement (:mod:`.evaluate`): :func:`evaluate_detectors` (detection error, success rate,
   precision, recall, mask mAP, DICE), :func:`compare_center_methods`.
 
@@ -34,6 +36,8 @@ _LAZY = {
     "guided_filter_rgb_reference": "mask_refine", "GuidedRefineConfig": "mask_refine",
     "FlowerVerifier": "verify", "VerifierConfig": "verify", "build_verifier_samples": "verify",
     "train_verifier": "verify", "tune_threshold": "verify", "relabel_by_center": "verify",
+    "FlowerMaskNet": "mask_net", "MaskNetConfig": "mask_net", "build_mask_samples": "mask_net",
+    "train_mask_net": "mask_net",
 }
 
 __all__ = ["Detections", "CENTER_METHODS", "DEFAULT_CENTER_METHOD", "mask_center", "mask_centers", *_LAZY]

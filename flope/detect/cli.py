@@ -153,6 +153,69 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
         console.print(f"copied to {dst}")
 
 
+@app.command("train-masknet")
+def train_masknet(dataset: Path = typer.Argument(..., help="Training BOP dataset: renders of training plants."),
+                  val: Path = typer.Option(..., help="Validation BOP dataset of the TRAINING plant: the crop DICE reported per epoch."),
+                  extra: list[Path] = typer.Option([], "--extra", help="More training BOP datasets. Repeatable."),
+                  out: Path = typer.Option(Path("runs/masknet/masknet.pt"), help="Mask-net checkpoint to write."),
+                  weights: Optional[Path] = typer.Option(None, help="Student checkpoint whose detections it redraws (default: the committed student, with its verifier)."),
+                  max_views: Optional[int] = typer.Option(None, help="Views used of each training dataset (default: all)."),
+                  max_samples: Optional[int] = typer.Option(None, help="Train on a random subset of this many detections."),
+                  epochs: int = typer.Option(8), seed: int = typer.Option(0),
+                  input_mask: str = typer.Option("raw", help="The detector's mask the net sees: raw (the network's; the net replaces the guided filter) or refined (after the filter)."),
+                  width: int = typer.Option(12, help="Width of the U-Net's first level."),
+                  threads: int = typer.Option(2), commit: bool = typer.Option(False, "--commit", help="Also copy to the committed mask-net path."),
+                  overwrite: bool = typer.Option(False, help="Replace an existing OUT.")) -> None:
+    """Train the second-stage mask net on the student's kept detections (flope.detect.mask_net)."""
+    import shutil
+    import time
+
+    import numpy as np
+    import torch
+    from rich.progress import Progress
+
+    from ._util import open_dataset
+    from .detector import FlowerDetector, _file_hash
+    from .mask_net import (MaskNetConfig, build_mask_samples, crop_dice, default_mask_net_path, input_dice,
+                           save_mask_net, train_mask_net)
+
+    if out.exists() and not overwrite:
+        _fail(FlopeError(f"{out} exists (pass --overwrite to replace it)"))
+    cmd = "flope " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        torch.set_num_threads(threads)
+        det = FlowerDetector(weights, backend="onnx", threads=threads, mask_net=None)
+        cfg = MaskNetConfig(input_mask=input_mask, width=width)
+        t0 = time.perf_counter()
+        sets = [dataset, *extra]
+        total = sum(min(len(open_dataset(d)), max_views or 10 ** 9) for d in sets)
+        with Progress(console=console) as bar:
+            task = bar.add_task("student detections", total=total)
+            samples = build_mask_samples(sets, det, cfg, max_views=max_views, progress=lambda: bar.advance(task))
+            task = bar.add_task("validation detections", total=len(open_dataset(val)))
+            vs = build_mask_samples([val], det, cfg, progress=lambda: bar.advance(task))
+        n_all = len(samples["X"])
+        if max_samples is not None and n_all > max_samples:
+            pick = np.random.default_rng(seed).choice(n_all, int(max_samples), replace=False)
+            samples = {k: v[pick] for k, v in samples.items()}
+        console.print(f"{len(samples['X'])} training detections (of {n_all}), {len(vs['X'])} validation")
+        net, hist = train_mask_net(samples, cfg, epochs=epochs, seed=seed, val=vs, log=console.print)
+        meta = {"detector_file_hash": _file_hash(det.weights), "detector": str(det.weights.name), "command": cmd,
+                "samples": int(len(samples["X"])), "epochs": epochs, "history": hist,
+                "validation": {"dataset": str(val), "crop_dice": crop_dice(net, vs, cfg), "crop_dice_input": input_dice(vs, cfg)},
+                "train_seconds": round(time.perf_counter() - t0, 1)}
+        save_mask_net(net, cfg, out, meta)
+    except FlopeError as e:
+        _fail(e)
+    console.print(f"validation crop DICE {meta['validation']['crop_dice']:.3f} (its input masks "
+                  f"{meta['validation']['crop_dice_input']:.3f}); wrote {out}")
+    if commit:
+        dst = default_mask_net_path()
+        shutil.copyfile(out, dst)
+        shutil.copyfile(out.with_suffix(".onnx"), dst.with_suffix(".onnx"))
+        console.print(f"copied to {dst}")
+
+
 @app.command("eval")
 def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset."),
                   weights: Optional[Path] = typer.Option(None, help="Student checkpoint (default: the committed student)."),
@@ -170,6 +233,8 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
                   compare_raw: bool = typer.Option(False, "--compare-raw", help="Also evaluate the student with its raw network masks (same run)."),
                   verify: bool = typer.Option(True, "--verifier/--no-verifier", help="Rescore the student's candidates with the committed verifier (default, when it matches the student)."),
                   compare_verifier: bool = typer.Option(False, "--compare-verifier", help="Also evaluate the student alone, without the verifier (same run)."),
+                  use_mask_net: bool = typer.Option(True, "--mask-net/--no-mask-net", help="Redraw the kept flowers' masks with the committed mask net (default, when it matches the student)."),
+                  compare_mask_net: bool = typer.Option(False, "--compare-mask-net", help="Also evaluate the student without the mask net (the guided filter's masks; same run)."),
                   tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's own score and NMS IoU thresholds (verifier off) by detection F1 on DATASET (a validation render of the TRAINING plant) and store them in the checkpoint.")) -> None:
     """Teacher(s) and student side by side on a held-out dataset: table + JSON."""
     from ..io_utils import write_text_atomic
@@ -178,7 +243,8 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
 
     try:
         det = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
-                             mask_refine=mask_refine, verifier=None if (tune_conf or not verify) else "auto")
+                             mask_refine=mask_refine, verifier=None if (tune_conf or not verify) else "auto",
+                             mask_net="auto" if (use_mask_net and not tune_conf) else None)
         if tune_conf:
             from .evaluate import set_checkpoint_conf, tune_confidence
 
@@ -196,14 +262,20 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
         for t in teacher:
             tt = _teacher(t, dino, sam, "white flower", 0.3, 0.3, device)
             models[f"teacher:{getattr(tt, 'name', t)}"] = tt.label
-        models[f"student:{det.backend_name}@{det.imgsz}" + (" + verifier" if det.verifier is not None else "")] = detector_fn(det)
+        models[f"student:{det.backend_name}@{det.imgsz}" + (" + verifier" if det.verifier is not None else "")
+               + (" + mask net" if det.mask_net is not None else "")] = detector_fn(det)
         if compare_verifier and det.verifier is not None:
             alone = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
-                                   mask_refine=mask_refine, verifier=None)
+                                   mask_refine=mask_refine, verifier=None, mask_net=None)
             models[f"student:{alone.backend_name}@{alone.imgsz} alone"] = detector_fn(alone)
+        if compare_mask_net and det.mask_net is not None:
+            nomn = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
+                                  mask_refine=mask_refine, verifier=det.verifier, mask_net=None)
+            models[f"student:{nomn.backend_name}@{nomn.imgsz}" + (" + verifier" if nomn.verifier is not None else "")
+                   + ", guided-filter masks"] = detector_fn(nomn)
         if compare_raw and mask_refine:
             raw = FlowerDetector(weights, backend=backend, imgsz=imgsz, conf=conf, device=device, threads=threads,
-                                 mask_refine=False, verifier=det.verifier)
+                                 mask_refine=False, verifier=det.verifier, mask_net=None)
             models[f"student:{raw.backend_name}@{raw.imgsz} raw masks"] = detector_fn(raw)
         rule = VisibilityRule(min_visib_fract=min_visib, min_px=min_px)
         report = evaluate_detectors(dataset, models, reference=next(iter(models)), rule=rule, success_px=success_px,

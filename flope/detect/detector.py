@@ -16,7 +16,11 @@ shared by every backend, so backends differ only in the network they run:
    verifier's low score floor in step 3, rescored by the second-stage CNN
    (:mod:`flope.detect.verify`) and kept at or above its threshold, its probability their score;
 6. (``mask_refine``, default) each mask refined on the image's colour edges by the guided
-   filter (:mod:`flope.detect.mask_refine`), its centre retaken from the refined mask.
+   filter (:mod:`flope.detect.mask_refine`), its centre retaken from the refined mask;
+7. (``mask_net``, default behind the committed student when its checkpoint matches) each kept
+   flower's mask redrawn from its crop by the second-stage U-Net (:mod:`flope.detect.mask_net`;
+   a net fed the raw mask replaces step 6), its centre retaken from the new mask; the
+   verifier's centre head, when on, gives the centres last.
 
 Weights: flope's compact checkpoint (``format: flope.detector/1``: the Ultralytics model
 yaml, an fp16 state dict, training metadata), loaded with ``torch.load(weights_only=True)``.
@@ -38,7 +42,7 @@ import numpy as np
 
 from ..errors import FlopeError, FormatError
 from ._util import flope_cache_dir, pick_device
-from .centers import DEFAULT_CENTER_METHOD, mask_center
+from .centers import DEFAULT_CENTER_METHOD, mask_center, mask_centers
 from .mask_refine import GuidedRefineConfig, box_pixel_bounds, refine_mask_window
 from .types import Detections
 
@@ -291,6 +295,23 @@ def _resolve_verifier(verifier, weights: Path | None, threads: int | None):
     return FlowerVerifier.load(verifier)
 
 
+def _resolve_mask_net(mask_net, weights: Path | None, threads: int | None):
+    """``FlowerDetector``'s ``mask_net`` argument -> a FlowerMaskNet or None (as the verifier's)."""
+    if mask_net is None:
+        return None
+    from .mask_net import FlowerMaskNet, default_mask_net_path
+
+    if isinstance(mask_net, FlowerMaskNet):
+        return mask_net
+    if isinstance(mask_net, str) and mask_net == "auto":
+        path = default_mask_net_path()
+        if weights is None or not path.is_file():
+            return None
+        m = FlowerMaskNet.load(path)
+        return m if m.meta.get("detector_file_hash") == _file_hash(Path(weights)) else None
+    return FlowerMaskNet.load(mask_net)
+
+
 # ----------------------------------------------------------------------------- pre / post
 def letterbox_shape(height: int, width: int, imgsz: int) -> tuple[float, tuple[int, int], tuple[int, int]]:
     """(scale, (new_h, new_w) resized, (in_h, in_w) padded to multiples of 32) for rect inference."""
@@ -334,13 +355,17 @@ class FlowerDetector:
     ``verifier_centers``: when the verifier has a centre head, each kept flower's centre is the
     one it regresses from its crop (the projected flower origin, which a mask's outline only
     approximates) instead of ``center_method`` on the mask; False keeps the mask's.
+    ``mask_net``: the learned second-stage mask (:mod:`flope.detect.mask_net`) that redraws
+    each kept flower's mask from its crop; with a net whose input is the network's raw mask it
+    replaces the guided filter, else it runs after it. ``"auto"`` (default), None, a path or a
+    :class:`~flope.detect.mask_net.FlowerMaskNet`, as ``verifier``.
     """
 
     def __init__(self, weights: str | Path | None = None, backend: str = "onnx", imgsz: int | None = None,
                  conf: float | None = None, iou: float | None = None, max_det: int = 100,
                  center_method: str = DEFAULT_CENTER_METHOD, device: str | None = None, threads: int | None = None, onnx_path: str | Path | None = None,
                  mask_refine: bool = True, refine_config: GuidedRefineConfig | None = None,
-                 verifier="auto", verifier_centers: bool = True):
+                 verifier="auto", verifier_centers: bool = True, mask_net="auto"):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.weights = Path(weights) if weights else default_weights()
@@ -360,16 +385,18 @@ class FlowerDetector:
         self.refine_config = refine_config or GuidedRefineConfig()
         self.verifier = _resolve_verifier(verifier, self.weights, threads)
         self.verifier_centers = bool(verifier_centers)
+        self.mask_net = _resolve_mask_net(mask_net, self.weights, threads)
         self.last_timing: dict[str, float] = {}
 
     @classmethod
     def from_backend(cls, backend, imgsz: int = 640, conf: float = 0.25, iou: float = 0.6, max_det: int = 100,
                      center_method: str = DEFAULT_CENTER_METHOD, mask_refine: bool = True,
                      refine_config: GuidedRefineConfig | None = None, verifier=None,
-                     verifier_centers: bool = True) -> "FlowerDetector":
+                     verifier_centers: bool = True, mask_net=None) -> "FlowerDetector":
         """A detector around any callable ``x (1, 3, H, W) -> (pred, proto)`` (same layout as the
         exported network): for custom runtimes and for testing the pre/post-processing
-        (``verifier``: None, a path or a FlowerVerifier; "auto" needs weights, so it means none)."""
+        (``verifier``, ``mask_net``: None, a path or the loaded stage; "auto" needs weights, so it
+        means none)."""
         self = cls.__new__(cls)
         self.weights, self.backend = None, backend
         self.imgsz, self.conf, self.iou, self.max_det = int(imgsz), float(conf), float(iou), int(max_det)
@@ -377,6 +404,7 @@ class FlowerDetector:
         self.mask_refine, self.refine_config = bool(mask_refine), refine_config or GuidedRefineConfig()
         self.verifier = _resolve_verifier(verifier, None, None)
         self.verifier_centers = bool(verifier_centers)
+        self.mask_net = _resolve_mask_net(mask_net, None, None)
         return self
 
     @property
@@ -421,8 +449,8 @@ class FlowerDetector:
             t5 = time.perf_counter()
             det = self._assemble(boxes, scores, windows, rgb.shape[:2])
             t6 = time.perf_counter()
-            if self.mask_refine and len(det):
-                det = self.refine(rgb, det, copy=False)
+            if len(det):
+                det = self.finish_masks(rgb, det, centers=vcenters is None)
             if vcenters is not None and len(det):        # the verifier's centre head: the flower origin
                 det.centers = vcenters.astype(np.float64)
             t_post += (t4 - t3) + (t6 - t5)          # decoding and the full-image masks
@@ -438,6 +466,23 @@ class FlowerDetector:
         """The score the network's candidates must exceed: the verifier's ``candidate_conf``
         when a verifier is on, else ``conf``."""
         return float(self.verifier.config.candidate_conf) if self.verifier is not None else self.conf
+
+    def finish_masks(self, rgb: np.ndarray, det: Detections, centers: bool = True) -> Detections:
+        """The kept detections' final masks from the network's (``det``'s, owned by the caller):
+        the guided filter (``mask_refine``) and / or the mask net (``mask_net``, which replaces the
+        filter when its input is the raw mask; with its ``boxes_from_masks`` the boxes become the
+        new masks' tight boxes), centres retaken from the final masks (``centers`` False: the
+        caller replaces them, e.g. by the verifier's centre head, so they are not computed)."""
+        net = getattr(self, "mask_net", None)
+        if net is None or net.config.input_mask != "raw":
+            if self.mask_refine:
+                det = self.refine(rgb, det, copy=False)
+        if net is not None:
+            masks, tight = net.masks(rgb, det, return_boxes=True)
+            boxes = tight if net.config.boxes_from_masks else det.boxes
+            c = mask_centers(masks, self.center_method) if centers else det.centers
+            det = Detections(boxes, det.scores, c, masks, det.image_size)
+        return det
 
     def refine(self, rgb: np.ndarray, det: Detections, copy: bool = True) -> Detections:
         """``det``'s masks refined on ``rgb``'s colour edges (:func:`refine_mask_window`) and kept

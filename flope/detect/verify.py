@@ -393,8 +393,9 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
     from .evaluate import REF_W, VisibilityRule, match_view
 
     conf0, refine0 = detector.conf, detector.mask_refine
-    ver0 = getattr(detector, "verifier", None)
+    ver0, net0 = getattr(detector, "verifier", None), getattr(detector, "mask_net", None)
     detector.conf, detector.mask_refine, detector.verifier = config.candidate_conf, False, None
+    detector.mask_net = None
     X, F, Y, T, side = [], [], [], [], []
     rule = VisibilityRule()
     try:
@@ -424,6 +425,7 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
                     progress()
     finally:
         detector.conf, detector.mask_refine, detector.verifier = conf0, refine0, ver0
+        detector.mask_net = net0
     S = config.crop_size
     return {"X": np.concatenate(X) if X else np.zeros((0, S, S, 4), np.uint8),
             "F": np.concatenate(F) if F else np.zeros((0, N_FEATURES), np.float32),
@@ -531,6 +533,7 @@ def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tup
     ds = open_dataset(dataset)
     n = len(ds) if max_views is None else min(len(ds), int(max_views))
     saved = detector.conf, detector.mask_refine, detector.verifier
+    net0 = getattr(detector, "mask_net", None)
     counts = {float(t): [0, 0] for t in thresholds}   # successes (tp), false detections (fp)
     base, n_true = [0, 0], 0
 
@@ -542,6 +545,7 @@ def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tup
 
     try:
         detector.conf, detector.mask_refine, detector.verifier = verifier.config.candidate_conf, False, None
+        detector.mask_net = None
         for i in range(n):
             v = ds[i]
             h, w = v.rgb.shape[:2]
@@ -559,6 +563,7 @@ def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tup
                 progress()
     finally:
         detector.conf, detector.mask_refine, detector.verifier = saved
+        detector.mask_net = net0
 
     def rates(tp, fp):
         sr, pr = tp / max(n_true, 1), tp / max(tp + fp, 1)

@@ -80,20 +80,19 @@ def _bank_for(dataset, cfg: TrainConfig, cache_dir: Path | None, log) -> CropBan
     for src in (("exact", "detector") if cfg.mask_source == "both" else (cfg.mask_source,)):
         detect, name = None, f"{root.name}_{tag}.npz"
         if src == "detector":
-            from ..detect.detector import DEFAULT_WEIGHTS, FlowerDetector
+            from ..detect.detector import DEFAULT_WEIGHTS, FlowerDetector, _file_hash
 
             w = Path(cfg.detector_weights or DEFAULT_WEIGHTS)
             if not w.exists():
                 raise FlopeError(f"{w}: detector weights not found (TrainConfig.detector_weights)")
-            st = w.stat()
-            name = f"{root.name}_{tag}_det-{w.stem}-{st.st_size}.npz"
-            det = None
+            det = FlowerDetector(w, backend="onnx", threads=cfg.threads)
+            # the cache is the crops of this detector with the second stages it loads (verifier, mask net)
+            stages = [x.path for x in (det.verifier, det.mask_net) if x is not None and x.path is not None]
+            key = _file_hash(w)[:12] + "".join("-" + _file_hash(Path(p))[:8] for p in stages)
+            name = f"{root.name}_{tag}_det-{w.stem}-{key}.npz"
 
-            def detect(view, _w=w):
-                nonlocal det
-                if det is None:
-                    det = FlowerDetector(_w, backend="onnx", threads=cfg.threads)
-                return det.detect(view.rgb)
+            def detect(view, _det=det):
+                return _det.detect(view.rgb)
         cache = cache_dir / name if cache_dir is not None else None
         if cache is not None and cache.exists():
             log(f"crop cache {cache}")
