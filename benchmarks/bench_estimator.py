@@ -136,12 +136,19 @@ def main() -> None:
     # and the detect stage without the guided mask refinement (the network's masks), same frames,
     # timed interleaved with the refined detector so that both see the same machine load
     if det_name.startswith("student"):
-        raw = FlowerDetector(args.detector, backend="onnx", threads=args.threads, mask_refine=False)
+        raw = FlowerDetector(args.detector, backend="onnx", threads=args.threads, mask_refine=False, mask_net=None)
         t_ref, t_raw = _interleaved_ms(det, raw, views)
         res["detect_ms_interleaved"] = {"refined": t_ref, "raw_masks": t_raw}
         Path(args.out).write_text(json.dumps(res, indent=2))
-        print(f"detect with / without the mask refinement (interleaved, same frames): {t_ref:.1f} / "
-              f"{t_raw:.1f} ms ({t_ref / max(t_raw, 1e-9):.2f}×)")
+        print(f"detect with / without the mask refinement (guided filter or mask net; interleaved, same frames): "
+              f"{t_ref:.1f} / {t_raw:.1f} ms ({t_ref / max(t_raw, 1e-9):.2f}×)")
+        if getattr(det, "mask_net", None) is not None:   # the mask net against the guided filter it replaces
+            guided = FlowerDetector(args.detector, backend="onnx", threads=args.threads, mask_net=None)
+            t_net, t_gf = _interleaved_ms(det, guided, views)
+            res["detect_ms_interleaved"].update({"mask_net": t_net, "guided_filter": t_gf})
+            Path(args.out).write_text(json.dumps(res, indent=2))
+            print(f"detect with the mask net / the guided filter (interleaved, same frames): {t_net:.1f} / "
+                  f"{t_gf:.1f} ms ({t_net / max(t_gf, 1e-9):.2f}×)")
         if det.verifier is not None:   # and without the second-stage verifier (the student's own threshold)
             alone = FlowerDetector(args.detector, backend="onnx", threads=args.threads, verifier=None)
             t_ver, t_alone = _interleaved_ms(det, alone, views)

@@ -296,7 +296,9 @@ def _resolve_verifier(verifier, weights: Path | None, threads: int | None):
 
 
 def _resolve_mask_net(mask_net, weights: Path | None, threads: int | None):
-    """``FlowerDetector``'s ``mask_net`` argument -> a FlowerMaskNet or None (as the verifier's)."""
+    """``FlowerDetector``'s ``mask_net`` argument -> a FlowerMaskNet or None (as the verifier's;
+    one ONNX Runtime thread: a second session's threads on the cores the detector's network uses
+    slowed that network by 1.5x in ``bench_detect`` at two threads)."""
     if mask_net is None:
         return None
     from .mask_net import FlowerMaskNet, default_mask_net_path
