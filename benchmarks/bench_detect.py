@@ -103,8 +103,7 @@ def main(argv=None):
             rows.append(row)
             print(_fmt(row), flush=True)
     for r in rows:   # the refinement against the raw masks, same size and backend, same run
-        base = next((b for b in rows if not b["mask_refine"] and b["backend"] == r["backend"] and b["imgsz"] == r["imgsz"]
-                     and b["verifier"] == r["verifier"] and b["mask_net"] == r["mask_net"]), None)
+        base = _baseline(rows, r, "mask_refine")
         if r["mask_refine"] and base is not None:
             r["ms_vs_raw"] = r["ms_mean"] / base["ms_mean"]
             extra = (f", DICE {base['dice_vs_reference']:.3f} -> {r['dice_vs_reference']:.3f}"
@@ -112,8 +111,7 @@ def main(argv=None):
             print(f"refinement {r['backend']} @ {r['imgsz']}: {base['ms_mean']:.1f} -> {r['ms_mean']:.1f} ms "
                   f"({r['ms_vs_raw']:.2f}x){extra}")
     for r in rows:   # the verifier against the student alone, same size, backend and masks, same run
-        base = next((b for b in rows if not b["verifier"] and b["backend"] == r["backend"] and b["imgsz"] == r["imgsz"]
-                     and b["mask_refine"] == r["mask_refine"] and b["mask_net"] == r["mask_net"]), None)
+        base = _baseline(rows, r, "verifier")
         if r["verifier"] and base is not None:
             r["ms_vs_no_verifier"] = r["ms_mean"] / base["ms_mean"]
             extra = (f", success {base['success_rate']:.1%} -> {r['success_rate']:.1%}, precision {base['precision']:.1%} -> "
@@ -121,8 +119,7 @@ def main(argv=None):
             print(f"verifier {r['backend']} @ {r['imgsz']}{' refined' if r['mask_refine'] else ''}: {base['ms_mean']:.1f} -> "
                   f"{r['ms_mean']:.1f} ms ({r['ms_vs_no_verifier']:.2f}x){extra}")
     for r in rows:   # the mask net against the same pipeline without it, same run
-        base = next((b for b in rows if not b["mask_net"] and b["backend"] == r["backend"] and b["imgsz"] == r["imgsz"]
-                     and b["mask_refine"] == r["mask_refine"] and b["verifier"] == r["verifier"]), None)
+        base = _baseline(rows, r, "mask_net")
         if r["mask_net"] and base is not None:
             r["ms_vs_no_mask_net"] = r["ms_mean"] / base["ms_mean"]
             extra = (f", DICE {base['dice_vs_reference']:.3f} -> {r['dice_vs_reference']:.3f}, mAP50 "
@@ -135,6 +132,12 @@ def main(argv=None):
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
     return out
+
+
+def _baseline(rows, r, stage):
+    """The row measured in the same run with ``stage`` off and everything else as in ``r``."""
+    same = [k for k in ("backend", "imgsz", "mask_refine", "verifier", "mask_net") if k != stage]
+    return next((b for b in rows if not b[stage] and all(b[k] == r[k] for k in same)), None)
 
 
 def _input_hw(size):

@@ -136,26 +136,19 @@ def main() -> None:
     # and the detect stage without the guided mask refinement (the network's masks), same frames,
     # timed interleaved with the refined detector so that both see the same machine load
     if det_name.startswith("student"):
-        raw = FlowerDetector(args.detector, backend="onnx", threads=args.threads, mask_refine=False, mask_net=None)
-        t_ref, t_raw = _interleaved_ms(det, raw, views)
-        res["detect_ms_interleaved"] = {"refined": t_ref, "raw_masks": t_raw}
-        Path(args.out).write_text(json.dumps(res, indent=2))
-        print(f"detect with / without the mask refinement (guided filter or mask net; interleaved, same frames): "
-              f"{t_ref:.1f} / {t_raw:.1f} ms ({t_ref / max(t_raw, 1e-9):.2f}×)")
-        if getattr(det, "mask_net", None) is not None:   # the mask net against the guided filter it replaces
-            guided = FlowerDetector(args.detector, backend="onnx", threads=args.threads, mask_net=None)
-            t_net, t_gf = _interleaved_ms(det, guided, views)
-            res["detect_ms_interleaved"].update({"mask_net": t_net, "guided_filter": t_gf})
+        def vs(other, keys, label):   # ``det`` against ``other``, interleaved; recorded and printed
+            t_a, t_b = _interleaved_ms(det, other, views)
+            res.setdefault("detect_ms_interleaved", {}).update({keys[0]: t_a, keys[1]: t_b})
             Path(args.out).write_text(json.dumps(res, indent=2))
-            print(f"detect with the mask net / the guided filter (interleaved, same frames): {t_net:.1f} / "
-                  f"{t_gf:.1f} ms ({t_net / max(t_gf, 1e-9):.2f}×)")
+            print(f"{label} (interleaved, same frames): {t_a:.1f} / {t_b:.1f} ms ({t_a / max(t_b, 1e-9):.2f}×)")
+
+        mk = lambda **kw: FlowerDetector(args.detector, backend="onnx", threads=args.threads, **kw)  # noqa: E731
+        vs(mk(mask_refine=False, mask_net=None), ("refined", "raw_masks"),
+           "detect with / without the mask refinement (guided filter or mask net)")
+        if det.mask_net is not None:   # the mask net against the guided filter it replaces
+            vs(mk(mask_net=None), ("mask_net", "guided_filter"), "detect with the mask net / the guided filter")
         if det.verifier is not None:   # and without the second-stage verifier (the student's own threshold)
-            alone = FlowerDetector(args.detector, backend="onnx", threads=args.threads, verifier=None)
-            t_ver, t_alone = _interleaved_ms(det, alone, views)
-            res["detect_ms_interleaved"].update({"with_verifier": t_ver, "without_verifier": t_alone})
-            Path(args.out).write_text(json.dumps(res, indent=2))
-            print(f"detect with / without the verifier (interleaved, same frames): {t_ver:.1f} / "
-                  f"{t_alone:.1f} ms ({t_ver / max(t_alone, 1e-9):.2f}×)")
+            vs(mk(verifier=None), ("with_verifier", "without_verifier"), "detect with / without the verifier")
 
 
 def _interleaved_ms(a, b, views) -> tuple[float, float]:

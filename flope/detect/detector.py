@@ -278,40 +278,34 @@ class _OpenVinoBackend:
         return np.asarray(res[self.model.output(0)]), np.asarray(res[self.model.output(1)])
 
 
-def _resolve_verifier(verifier, weights: Path | None, threads: int | None):
-    """``FlowerDetector``'s ``verifier`` argument -> a FlowerVerifier or None (see its doc)."""
-    if verifier is None:
+def _resolve_second_stage(arg, cls, default_path: Path, weights_hash: str | None):
+    """``FlowerDetector``'s ``verifier`` / ``mask_net`` argument -> a loaded ``cls`` or None (see
+    its doc): None is off, an instance is used as is, ``"auto"`` is the committed file at
+    ``default_path`` when it was trained for the detector's weights (its
+    ``meta["detector_file_hash"]`` equals ``weights_hash``), else none; anything else is a path.
+    Loaded with one ONNX Runtime thread: a second session's thread pool on the cores the
+    detector's network uses slowed that network by 1.5x in ``bench_detect`` at two threads."""
+    if arg is None:
         return None
+    if isinstance(arg, cls):
+        return arg
+    if isinstance(arg, str) and arg == "auto":
+        if weights_hash is None or not default_path.is_file():
+            return None
+        stage = cls.load(default_path)
+        return stage if stage.meta.get("detector_file_hash") == weights_hash else None
+    return cls.load(arg)
+
+
+def _resolve_second_stages(verifier, mask_net, weights: Path | None) -> tuple:
+    """(verifier, mask net) for ``FlowerDetector``; the weights are hashed once, only for "auto"."""
+    from .mask_net import FlowerMaskNet, default_mask_net_path
     from .verify import FlowerVerifier, default_verifier_path
 
-    if isinstance(verifier, FlowerVerifier):
-        return verifier
-    if isinstance(verifier, str) and verifier == "auto":
-        path = default_verifier_path()
-        if weights is None or not path.is_file():
-            return None
-        v = FlowerVerifier.load(path)
-        return v if v.meta.get("detector_file_hash") == _file_hash(Path(weights)) else None
-    return FlowerVerifier.load(verifier)
-
-
-def _resolve_mask_net(mask_net, weights: Path | None, threads: int | None):
-    """``FlowerDetector``'s ``mask_net`` argument -> a FlowerMaskNet or None (as the verifier's;
-    one ONNX Runtime thread: a second session's threads on the cores the detector's network uses
-    slowed that network by 1.5x in ``bench_detect`` at two threads)."""
-    if mask_net is None:
-        return None
-    from .mask_net import FlowerMaskNet, default_mask_net_path
-
-    if isinstance(mask_net, FlowerMaskNet):
-        return mask_net
-    if isinstance(mask_net, str) and mask_net == "auto":
-        path = default_mask_net_path()
-        if weights is None or not path.is_file():
-            return None
-        m = FlowerMaskNet.load(path)
-        return m if m.meta.get("detector_file_hash") == _file_hash(Path(weights)) else None
-    return FlowerMaskNet.load(mask_net)
+    auto = any(isinstance(a, str) and a == "auto" for a in (verifier, mask_net))
+    h = _file_hash(Path(weights)) if (auto and weights is not None) else None
+    return (_resolve_second_stage(verifier, FlowerVerifier, default_verifier_path(), h),
+            _resolve_second_stage(mask_net, FlowerMaskNet, default_mask_net_path(), h))
 
 
 # ----------------------------------------------------------------------------- pre / post
@@ -385,9 +379,8 @@ class FlowerDetector:
         self.center_method = center_method
         self.mask_refine = bool(mask_refine)
         self.refine_config = refine_config or GuidedRefineConfig()
-        self.verifier = _resolve_verifier(verifier, self.weights, threads)
+        self.verifier, self.mask_net = _resolve_second_stages(verifier, mask_net, self.weights)
         self.verifier_centers = bool(verifier_centers)
-        self.mask_net = _resolve_mask_net(mask_net, self.weights, threads)
         self.last_timing: dict[str, float] = {}
 
     @classmethod
@@ -404,9 +397,8 @@ class FlowerDetector:
         self.imgsz, self.conf, self.iou, self.max_det = int(imgsz), float(conf), float(iou), int(max_det)
         self.center_method, self.last_timing = center_method, {}
         self.mask_refine, self.refine_config = bool(mask_refine), refine_config or GuidedRefineConfig()
-        self.verifier = _resolve_verifier(verifier, None, None)
+        self.verifier, self.mask_net = _resolve_second_stages(verifier, mask_net, None)
         self.verifier_centers = bool(verifier_centers)
-        self.mask_net = _resolve_mask_net(mask_net, None, None)
         return self
 
     @property
@@ -475,7 +467,7 @@ class FlowerDetector:
         filter when its input is the raw mask; with its ``boxes_from_masks`` the boxes become the
         new masks' tight boxes), centres retaken from the final masks (``centers`` False: the
         caller replaces them, e.g. by the verifier's centre head, so they are not computed)."""
-        net = getattr(self, "mask_net", None)
+        net = self.mask_net
         if net is None or net.config.input_mask != "raw":
             if self.mask_refine:
                 det = self.refine(rgb, det, copy=False)

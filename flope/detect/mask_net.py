@@ -37,7 +37,7 @@ import numpy as np
 from ..errors import FormatError
 from ..io_utils import write_bytes_atomic
 from .types import Detections
-from .verify import _crop_region, verifier_crops
+from .verify import _crop_region, _to_tensor, _torch, crop_frames, verifier_crops
 
 FORMAT = "flope.masknet/1"
 
@@ -60,12 +60,6 @@ class MaskNetConfig:
     threshold: float = 0.5
     dice_weight: float = 1.0
     boxes_from_masks: bool = True
-
-
-def _torch():
-    import torch
-
-    return torch
 
 
 def make_mask_net(width: int = 12):
@@ -142,11 +136,6 @@ def paste_crop_probabilities(prob: np.ndarray, boxes: np.ndarray, image_hw: tupl
     return (out, tight) if return_boxes else out
 
 
-def _to_tensor(crops: np.ndarray):
-    torch = _torch()
-    return torch.from_numpy(np.ascontiguousarray(crops.transpose(0, 3, 1, 2))).float().div_(255.0)
-
-
 def default_mask_net_path() -> Path:
     return Path(__file__).parent / "assets" / "flower-masknet.pt"
 
@@ -191,16 +180,17 @@ class FlowerMaskNet:
             raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
         if backend in ("auto", "onnx"):
             try:
-                import onnxruntime as ort
+                import onnxruntime  # noqa: F401
             except ImportError:
                 if backend == "onnx":
                     raise
-                ort = None
-            if ort is not None and onnx_path.exists():
-                so = ort.SessionOptions()
-                so.intra_op_num_threads = int(threads)
-                so.inter_op_num_threads = 1
-                session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+                have_ort = False
+            else:
+                have_ort = True
+            if have_ort and onnx_path.exists():
+                from ._util import ort_cpu_session
+
+                session = ort_cpu_session(onnx_path, threads)
             elif backend == "onnx":
                 raise FileNotFoundError(f"{onnx_path}: no ONNX twin of {p} (save_mask_net writes it)")
         net = None
@@ -291,16 +281,15 @@ def build_mask_samples(datasets, detector, config: MaskNetConfig = MaskNetConfig
     uint8`` (the matched flower's exact visible mask, 0..255), ``"side": (N,)`` (crop side, px
     of the image)``}``; with ``both_masks`` also ``"M_raw"`` and ``"M_refined"`` (N, S, S) uint8,
     both of the detector's masks in the same crops (to compare the two inputs on one set)."""
-    from ._util import open_dataset
+    from ._util import detector_settings, open_dataset
     from .evaluate import VisibilityRule, match_view
 
     if config.input_mask not in ("raw", "refined"):
         raise ValueError(f"input_mask must be 'raw' or 'refined', got {config.input_mask!r}")
-    refine0, net0 = detector.mask_refine, getattr(detector, "mask_net", None)
-    detector.mask_refine, detector.mask_net = False, None
+    refine0 = detector.mask_refine
     X, Y, side, MR, MF = [], [], [], [], []
     rule = VisibilityRule()
-    try:
+    with detector_settings(detector, mask_refine=False, mask_net=None):
         for ds in datasets:
             ds = open_dataset(ds)
             n = len(ds) if max_views is None else min(len(ds), int(max_views))
@@ -323,13 +312,9 @@ def build_mask_samples(datasets, detector, config: MaskNetConfig = MaskNetConfig
                         if both_masks:
                             MR.append(crop_targets(d.masks[di], boxes, config))
                             MF.append(crop_targets(ref.masks[di], boxes, config))
-                        b = boxes.astype(np.float64)
-                        side.append((np.maximum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) * config.crop_scale + 2)
-                                    .astype(np.float32))
+                        side.append(crop_frames(boxes, config.crop_scale)[1].astype(np.float32))
                 if progress is not None:
                     progress()
-    finally:
-        detector.mask_refine, detector.mask_net = refine0, net0
     S = config.crop_size
     out = {"X": np.concatenate(X) if X else np.zeros((0, S, S, 4), np.uint8),
            "Y": np.concatenate(Y) if Y else np.zeros((0, S, S), np.uint8),

@@ -267,12 +267,9 @@ class FlowerVerifier:
         if backend == "onnx" and not onnx_path.is_file():
             raise FormatError(onnx_path, "<file>", "does not exist (save_verifier writes it beside the .pt)")
         if backend != "torch" and onnx_path.is_file():
-            import onnxruntime as ort
+            from ._util import ort_cpu_session
 
-            so = ort.SessionOptions()
-            so.intra_op_num_threads, so.inter_op_num_threads = max(int(threads), 1), 1
-            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-            session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+            session = ort_cpu_session(onnx_path, threads)
         return cls(net, cfg, json.loads(ck.get("meta", "{}")), p, session)
 
     @property
@@ -389,16 +386,12 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
     of the flower the evaluation matched the candidate to (:func:`image_to_crop_center`), NaN
     for a candidate matched to none; ``side``: each crop's side in pixels of the evaluation's
     1280 × 720 frame (for :func:`relabel_by_center`)."""
-    from ._util import open_dataset
+    from ._util import detector_settings, open_dataset
     from .evaluate import REF_W, VisibilityRule, match_view
 
-    conf0, refine0 = detector.conf, detector.mask_refine
-    ver0, net0 = getattr(detector, "verifier", None), getattr(detector, "mask_net", None)
-    detector.conf, detector.mask_refine, detector.verifier = config.candidate_conf, False, None
-    detector.mask_net = None
     X, F, Y, T, side = [], [], [], [], []
     rule = VisibilityRule()
-    try:
+    with detector_settings(detector, conf=config.candidate_conf, mask_refine=False, verifier=None, mask_net=None):
         for ds in datasets:
             ds = open_dataset(ds)
             n = len(ds) if max_views is None else min(len(ds), int(max_views))
@@ -423,9 +416,6 @@ def build_verifier_samples(datasets, detector, config: VerifierConfig = Verifier
                                     .astype(np.float32))
                 if progress is not None:
                     progress()
-    finally:
-        detector.conf, detector.mask_refine, detector.verifier = conf0, refine0, ver0
-        detector.mask_net = net0
     S = config.crop_size
     return {"X": np.concatenate(X) if X else np.zeros((0, S, S, 4), np.uint8),
             "F": np.concatenate(F) if F else np.zeros((0, N_FEATURES), np.float32),
@@ -526,14 +516,13 @@ def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tup
     keeps its share, refined, with the centre head's centres when it has one (and ``use_centers``). Returns ``{"best_threshold", "by_threshold": {t: {success_rate,
     precision, f1}}, "student_only": the same rates for the student's own score threshold,
     "views"}``."""
-    from ._util import open_dataset
+    from ._util import detector_settings, open_dataset
     from .evaluate import VisibilityRule
 
     rule = rule or VisibilityRule()
     ds = open_dataset(dataset)
     n = len(ds) if max_views is None else min(len(ds), int(max_views))
-    saved = detector.conf, detector.mask_refine, detector.verifier
-    net0 = getattr(detector, "mask_net", None)
+    conf0, refine0 = detector.conf, detector.mask_refine
     counts = {float(t): [0, 0] for t in thresholds}   # successes (tp), false detections (fp)
     base, n_true = [0, 0], 0
 
@@ -543,9 +532,8 @@ def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tup
             c[0] += int((st == 1).sum())
             c[1] += int((st == 3).sum())
 
-    try:
-        detector.conf, detector.mask_refine, detector.verifier = verifier.config.candidate_conf, False, None
-        detector.mask_net = None
+    with detector_settings(detector, conf=verifier.config.candidate_conf, mask_refine=False, verifier=None,
+                           mask_net=None):
         for i in range(n):
             v = ds[i]
             h, w = v.rgb.shape[:2]
@@ -553,17 +541,14 @@ def tune_threshold(dataset, detector, verifier: "FlowerVerifier", thresholds=tup
             raw = detector.detect(v.rgb)
             if len(raw):
                 p, centers = verifier.predict(v.rgb, raw)
-                refined = detector.refine(v.rgb, raw) if saved[1] else raw
-                add(base, refined.select(np.flatnonzero(refined.scores > saved[0])), v)
+                refined = detector.refine(v.rgb, raw) if refine0 else raw
+                add(base, refined.select(np.flatnonzero(refined.scores > conf0)), v)
                 if centers is not None and use_centers:
                     refined = Detections(refined.boxes, refined.scores, centers, refined.masks, refined.image_size)
                 for t, c in counts.items():
                     add(c, refined.select(np.flatnonzero(p >= t)), v)
             if progress is not None:
                 progress()
-    finally:
-        detector.conf, detector.mask_refine, detector.verifier = saved
-        detector.mask_net = net0
 
     def rates(tp, fp):
         sr, pr = tp / max(n_true, 1), tp / max(tp + fp, 1)

@@ -251,16 +251,16 @@ def evaluate_table1(scene_or_dataset: str | Path, out_dir: str | Path, cfg: Eval
             log(f"student path skipped: {e}")
         else:
             det_bytes = _file_bytes(det.weights)
-            for v in (det.verifier, getattr(det, "mask_net", None)):   # the second stages are the student's too
+            for v in (det.verifier, det.mask_net):   # the second stages are the student's too
                 if v is not None and v.path is not None:
                     det_bytes += _file_bytes(v.path.with_suffix(".onnx") if v.backend == "onnx" else v.path)
             log(f"student path ({det.weights}{' + verifier ' + str(det.verifier.path) if det.verifier else ''}"
-                f"{' + mask net ' + str(det.mask_net.path) if getattr(det, 'mask_net', None) else ''}) ...")
+                f"{' + mask net ' + str(det.mask_net.path) if det.mask_net else ''}) ...")
             fn = lambda view: det.detect(view.rgb)  # noqa: E731
             report["paths"]["student"], accs["student"] = run_path(views, fn, est, cfg, pose_bytes + det_bytes)
             report["student_detector"] = str(det.weights)
             report["student_verifier"] = str(det.verifier.path) if det.verifier is not None else None
-            report["student_mask_net"] = str(det.mask_net.path) if getattr(det, "mask_net", None) is not None else None
+            report["student_mask_net"] = str(det.mask_net.path) if det.mask_net is not None else None
             streamer = Estimator(est.orienter, det, est.config)
             report["paths"]["student"]["fps_stream"] = stream_fps(views, streamer)
             if det.thread_safe:
