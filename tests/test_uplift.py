@@ -250,3 +250,20 @@ def test_estimator_uses_the_rim_centre_for_a_hidden_flower():
         (m,) = est(rgb, depth, K, np.eye(4), detections=det).measurements
         assert bool(np.hypot(*(m.center_px - c)) < 1.0) is close
         assert m.center_source == ("rim" if rim else "detector")
+
+
+def test_fast_median_and_covariance_equal_numpy():
+    """The uplift's one-partition median and centred 3×3 covariance give numpy's values (the
+    estimator's depths and plane fits must not change with the speed-up)."""
+    from flope.pose.uplift import _cov3, _median
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 8, 15, 100, 101):
+        for dt in (np.float32, np.float64):
+            a = rng.normal(0.4, 0.05, n).astype(dt)
+            assert _median(a) == np.median(a)
+            assert _median(a).dtype == np.median(a).dtype
+    assert np.isnan(_median(np.zeros(0, np.float32)))
+    P = rng.normal(size=(50, 3))
+    Q = P - P.mean(0)
+    np.testing.assert_allclose(_cov3(Q), np.cov(Q.T), rtol=1e-12, atol=1e-15)

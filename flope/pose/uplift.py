@@ -24,6 +24,24 @@ import numpy as np
 DEPTH_CONVENTIONS = ("z", "ray")
 
 
+
+def _median(a: np.ndarray):
+    """``np.median`` of a 1-D array by one partition (the same value; numpy's generic median costs
+    ~30 µs of overhead per call, and the uplift takes several per flower)."""
+    n = len(a)
+    k = n // 2
+    if n == 0:
+        return np.float64("nan")
+    if n % 2:
+        return np.partition(a, k)[k]
+    return np.partition(a, (k - 1, k))[k - 1:k + 1].mean()
+
+
+def _cov3(Q: np.ndarray) -> np.ndarray:
+    """``np.cov(Q.T)`` of centred (N, 3) points."""
+    return (Q.T @ Q) / max(len(Q) - 1, 1)
+
+
 def pixel_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(..., 2) pixels -> (..., 3) ``K^{-1} ũ`` (z component 1)."""
     uv = np.asarray(uv, np.float64)
@@ -133,8 +151,8 @@ def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | No
         near = ((xs - center_uv[0]) ** 2 + (ys - center_uv[1]) ** 2) <= rc * rc
         vals = vals_all[near]
         if len(vals) >= config.min_center_pixels:
-            med = float(np.median(vals))
-            return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), "center")
+            med = float(_median(vals))
+            return MaskDepth(med, True, int(len(vals)), float(_median(np.abs(vals - med))), "center")
     vals = vals_all
     if len(vals) >= config.min_pixels:
         source = "mask"
@@ -142,8 +160,8 @@ def mask_depth(depth_m: np.ndarray, mask: np.ndarray, center_uv: np.ndarray | No
         source = "sparse"
     else:
         return MaskDepth(float("nan"), False, int(len(vals)), float("nan"), "none")
-    med = float(np.median(vals))
-    return MaskDepth(med, True, int(len(vals)), float(np.median(np.abs(vals - med))), source)
+    med = float(_median(vals))
+    return MaskDepth(med, True, int(len(vals)), float(_median(np.abs(vals - med))), source)
 
 
 def ring_depth_range(depth_m: np.ndarray, mask: np.ndarray, box_xyxy: np.ndarray, K: np.ndarray, ring_px: int = 16,
@@ -169,7 +187,7 @@ def ring_depth_range(depth_m: np.ndarray, mask: np.ndarray, box_xyxy: np.ndarray
     z = d[ys, xs]
     if config.convention == "ray":
         z = z / np.linalg.norm(pixel_rays(np.stack([xs + x0, ys + y0], 1), K), axis=1)
-    return float(np.median(z)), float(np.percentile(z, 90))
+    return float(_median(z)), float(np.percentile(z, 90))
 
 
 def point_covariance(uv: np.ndarray, z: float, K: np.ndarray, sigma_px: float, sigma_z: float) -> np.ndarray:
@@ -236,8 +254,8 @@ def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config
     if len(xs) < min_points:
         return bad
     z = d[ys, xs].astype(np.float64)
-    med = np.median(z)
-    keep = np.abs(z - med) < 4 * np.median(np.abs(z - med)) + 0.01
+    med = _median(z)
+    keep = np.abs(z - med) < 4 * _median(np.abs(z - med)) + 0.01
     if keep.sum() < min_points:
         return bad
     uv = np.stack([xs[keep] + ox, ys[keep] + oy], 1).astype(np.float64)
@@ -246,7 +264,7 @@ def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config
         r = r / np.linalg.norm(r, axis=1, keepdims=True)
     P = r * z[keep, None]
     Q = P - P.mean(axis=0)
-    ev, V = np.linalg.eigh(np.cov(Q.T))
+    ev, V = np.linalg.eigh(_cov3(Q))
     if trim_m > 0:
         # RANSAC (the PCA plane and ``ransac_iters`` planes through random point triples; the
         # one with the most points within trim_m wins, counted on at most ``ransac_points``
@@ -274,7 +292,7 @@ def fit_petal_plane(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config
                 break
             P = P[inl]
             Q = P - P.mean(axis=0)
-            ev, V = np.linalg.eigh(np.cov(Q.T))
+            ev, V = np.linalg.eigh(_cov3(Q))
             inl = np.abs(Q @ V[:, 0]) < trim_m
     ev = np.maximum(ev, 0.0)
     planarity = float(ev[0] / max(ev[1], 1e-18))
@@ -336,7 +354,7 @@ def fit_rim_circle(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config:
     ok = np.isfinite(dz) & (dz >= config.min_depth_m) & (dz <= config.max_depth_m)
     if ok.sum() < min_depth_points:
         return None
-    med = float(np.median(dz[ok]))
+    med = float(_median(dz[ok]))
     ok &= np.abs(dz - med) < 0.03
     if ok.sum() < min_depth_points:
         return None
@@ -347,7 +365,7 @@ def fit_rim_circle(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray, config:
         zz = zz / np.linalg.norm(rays, axis=1)
     P = rays * zz[:, None]
     mu = P.mean(0)
-    _, evec = np.linalg.eigh(np.cov((P - mu).T))
+    _, evec = np.linalg.eigh(_cov3(P - mu))
     nrm, e1, e2 = evec[:, 0], evec[:, 2], evec[:, 1]
     cnts, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not cnts:
