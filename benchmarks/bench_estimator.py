@@ -27,7 +27,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", required=True, help="BOP dataset at 1280×720 (e.g. a held-out render).")
     ap.add_argument("--views", type=int, default=30)
-    ap.add_argument("--posenet", default=None)
+    ap.add_argument("--posenet", nargs="+", default=None, help="PoseNet model(s); several: an ensemble (default: the committed pair).")
     ap.add_argument("--detector", default=None, help="Student weights (default: the committed one, if any).")
     ap.add_argument("--backend", default="onnx", help="PoseNet backend: onnx or torch.")
     ap.add_argument("--threads", type=int, default=1)
@@ -44,11 +44,11 @@ def main() -> None:
     from flope.detect.teacher import ExactTeacher
     from flope.errors import FlopeError
     from flope.estimator import Estimator
-    from flope.pose.infer import DEFAULT_MODEL
+    from flope.pose.infer import DEFAULT_MODELS
 
     ds = BopDataset(args.dataset)
     views = [ds[i] for i in range(min(len(ds), args.views))]
-    est = Estimator.default(model=args.posenet or DEFAULT_MODEL, backend=args.backend, threads=args.threads)
+    est = Estimator.default(model=args.posenet or DEFAULT_MODELS, backend=args.backend, threads=args.threads)
     det_name = "student (YOLO11n-seg, ONNX Runtime)"
     try:
         from flope.detect.detector import FlowerDetector

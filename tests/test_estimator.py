@@ -5,7 +5,7 @@ import pytest
 
 from flope.detect.types import Detections
 from flope.estimator import Estimator, EstimatorConfig
-from flope.pose.infer import DEFAULT_MODEL, Orienter
+from flope.pose.infer import DEFAULT_MODEL, DEFAULT_MODELS, Orienter
 from flope.pose.model import PoseNetConfig
 from flope.pose.rotations import minimal_rotation_np
 
@@ -250,3 +250,37 @@ def test_a_half_hidden_flower_is_trusted_less_across_the_ray():
     np.testing.assert_allclose(half.position_cov_camera - off.position_cov_camera, s_occ ** 2 * P, atol=1e-12)
     assert ray @ half.position_cov_camera @ ray == pytest.approx(ray @ off.position_cov_camera @ ray, rel=1e-9)
     assert np.trace(P @ whole.position_cov_camera) < 0.5 * np.trace(P @ half.position_cov_camera)
+
+
+@pytest.mark.skipif(not all(p.exists() for p in DEFAULT_MODELS), reason="no committed PoseNet pair")
+def test_orienter_ensemble_averages_facings_of_committed_pair():
+    """The default estimator runs the committed pair; the ensemble's facing is the normalised sum
+    of the members' facings, its twist the first member's, its offsets their mean."""
+    from flope.pose.infer import OrienterEnsemble, load_orienter
+
+    ens = load_orienter(DEFAULT_MODELS, backend="onnx", threads=1)
+    assert isinstance(ens, OrienterEnsemble) and len(ens.members) == 2
+    assert isinstance(Estimator.default(backend="onnx", threads=1).orienter, OrienterEnsemble)
+    rng = np.random.default_rng(1)
+    S = ens.crop_size
+    crops = np.zeros((6, S, S, 3), np.uint8)
+    yy, xx = np.mgrid[:S, :S]
+    for i in range(6):        # a bright disc, off-centre by a different amount each
+        c = S / 2 + rng.uniform(-6, 6, 2)
+        crops[i][(xx - c[0]) ** 2 + (yy - c[1]) ** 2 < (S / 3) ** 2] = (235, 235, 225)
+    (R1, o1), (R2, o2) = ens.members[0].predict(crops), ens.members[1].predict(crops)
+    R, o = ens.predict(crops)
+    z = R1[:, :, 2] + R2[:, :, 2]
+    np.testing.assert_allclose(R[:, :, 2], z / np.linalg.norm(z, axis=1, keepdims=True), atol=1e-9)
+    np.testing.assert_allclose(o, (o1 + o2) / 2, atol=1e-9)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    # the twist is the first member's: R is R1 turned about an axis normal to R1's facing
+    D = R @ R1.transpose(0, 2, 1)
+    axis = np.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], 1)
+    np.testing.assert_allclose(np.sum(axis * R1[:, :, 2], axis=1), 0.0, atol=1e-9)
+    # one model alone is a plain Orienter; members must agree on the crop
+    assert isinstance(load_orienter([DEFAULT_MODELS[0]], backend="onnx"), Orienter)
+    other = load_orienter(DEFAULT_MODELS[1], backend="onnx")
+    other.cfg = type(other.cfg)(**{**other.cfg.__dict__, "crop_size": S + 8})
+    with pytest.raises(ValueError, match="disagree on the crop"):
+        OrienterEnsemble([ens.members[0], other])

@@ -23,7 +23,7 @@ def eval_table1(scene: Path = typer.Argument(..., help="Held-out scene folder (r
                 views: int = typer.Option(100, help="Views to render from a scene."),
                 seed: int = typer.Option(1, help="Seed of the rendered views."),
                 width: int = typer.Option(1280), height: int = typer.Option(720),
-                posenet: Optional[Path] = typer.Option(None, help="PoseNet model (.pt with .json; default: committed)."),
+                posenet: list[Path] = typer.Option([], "--posenet", help="PoseNet model (.pt with .json); repeat it for an ensemble whose facings are averaged (default: the committed pair)."),
                 detector: Optional[Path] = typer.Option(None, help="Student detector weights (default: committed)."),
                 backend: str = typer.Option("auto", help="PoseNet backend: onnx, torch or auto."),
                 threads: Optional[int] = typer.Option(1, help="CPU threads per network (1 is fastest on shared cores)."),
@@ -34,7 +34,7 @@ def eval_table1(scene: Path = typer.Argument(..., help="Held-out scene folder (r
 
     cfg = EvalConfig(views=views, seed=seed, width=width, height=height, max_views=max_views)
     try:
-        evaluate_table1(scene, out, cfg, posenet=posenet, detector_weights=detector, backend=backend, threads=threads,
+        evaluate_table1(scene, out, cfg, posenet=list(posenet) or None, detector_weights=detector, backend=backend, threads=threads,
                         paths=tuple(p.strip() for p in paths.split(",") if p.strip()), log=typer.echo)
     except FlopeError as e:
         typer.echo(f"error: {e}", err=True)

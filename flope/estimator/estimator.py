@@ -1,7 +1,7 @@
 """The flower pose estimator P(I, D): detect, crop, orient, uplift, to the world.
 
     from flope.estimator import Estimator
-    est = Estimator.default(detector)              # committed PoseNet, ONNX Runtime
+    est = Estimator.default(detector)              # committed PoseNet pair, ONNX Runtime
     result = est(rgb, depth_m, K, world_from_camera)
     for m in result.measurements: m.x_world_m, m.R_world_flower, m.depth_valid, m.position_cov_world
 
@@ -52,7 +52,7 @@ import numpy as np
 
 from ..geometry.rotations import project_to_so3
 from ..pose.crops import crop_point_to_image, extract_crops
-from ..pose.infer import DEFAULT_MODEL, Orienter
+from ..pose.infer import DEFAULT_MODELS, Orienter, load_orienter
 from ..pose.uplift import (DepthConfig, box_window, camera_to_world, fit_petal_plane, fit_rim_circle, mask_depth,
                            pixel_rays, point_covariance, ring_depth_range, uplift)
 from ..refine.measurement import RangeBiasModel
@@ -236,9 +236,11 @@ class Estimator:
         self._rot_sigma = rs
 
     @classmethod
-    def default(cls, detector: Callable | None = None, model: str | Path = DEFAULT_MODEL, backend: str = "auto",
+    def default(cls, detector: Callable | None = None, model=DEFAULT_MODELS, backend: str = "auto",
                 threads: int | None = None, config: EstimatorConfig = EstimatorConfig()) -> "Estimator":
-        return cls(Orienter.load(model, backend=backend, threads=threads), detector, config)
+        """``model``: one PoseNet path, or several (an :class:`~flope.pose.infer.OrienterEnsemble`;
+        default: the committed pair)."""
+        return cls(load_orienter(model, backend=backend, threads=threads), detector, config)
 
     def __call__(self, rgb, depth_m, K, world_from_camera, detections=None) -> EstimatorResult:
         return self.estimate(rgb, depth_m, K, world_from_camera, detections)

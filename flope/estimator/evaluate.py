@@ -214,12 +214,13 @@ def _file_bytes(*paths) -> int:
 
 
 def evaluate_table1(scene_or_dataset: str | Path, out_dir: str | Path, cfg: EvalConfig = EvalConfig(),
-                    posenet: str | Path | None = None, detector_weights: str | Path | None = None,
+                    posenet=None, detector_weights: str | Path | None = None,
                     backend: str = "auto", threads: int | None = None, paths: tuple[str, ...] = ("teacher", "student"),
                     log: Callable[[str], None] | None = print) -> dict:
-    """Table I (see module doc). Returns the report (also written to ``out_dir``)."""
+    """Table I (see module doc). Returns the report (also written to ``out_dir``). ``posenet``:
+    one PoseNet path or several (an ensemble; default: the committed pair)."""
     from ..detect.teacher import ExactTeacher
-    from ..pose.infer import DEFAULT_MODEL, model_paths
+    from ..pose.infer import DEFAULT_MODELS, model_files
     from .estimator import Estimator
 
     log = log or (lambda s: None)
@@ -228,11 +229,12 @@ def evaluate_table1(scene_or_dataset: str | Path, out_dir: str | Path, cfg: Eval
     ds = prepare_views(scene_or_dataset, out, cfg)
     idx = range(len(ds)) if cfg.max_views is None else range(min(len(ds), cfg.max_views))
     views = [ds[i] for i in idx]  # load once: the timing measures the estimator, not JPEG decoding
-    est = Estimator.default(model=posenet or DEFAULT_MODEL, backend=backend, threads=threads)
-    pt, _, ox = model_paths(posenet or DEFAULT_MODEL)
-    pose_bytes = _file_bytes(ox if est.orienter.backend == "onnx" else pt)
+    models = posenet or DEFAULT_MODELS
+    est = Estimator.default(model=models, backend=backend, threads=threads)
+    files = model_files(models, est.orienter.backend)
+    pose_bytes = _file_bytes(*files)
     report = {"format": "flope.table1/1", "dataset": str(getattr(ds, "root", scene_or_dataset)), "config": asdict(cfg),
-              "posenet": str(est.orienter.path), "posenet_backend": est.orienter.backend, "paths": {}, "paper": PAPER,
+              "posenet": ", ".join(str(f) for f in files), "posenet_backend": est.orienter.backend, "paths": {}, "paper": PAPER,
               "targets": TARGETS, "notes": []}
     accs = {}
     if "teacher" in paths:

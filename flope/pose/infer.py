@@ -2,11 +2,17 @@
 
     orienter = Orienter.load("flope/assets/models/posenet.pt", backend="onnx")
     R_crop_flower, offsets = orienter.predict(crops_uint8)   # (N, S, S, 3) RGB
+    orienter = load_orienter(DEFAULT_MODELS)                 # the committed pair, averaged facings
 
 Backends: ``"torch"`` (eval mode, ``torch.no_grad``) and ``"onnx"`` (ONNX Runtime, CPU; the
 ``.onnx`` next to the ``.pt``). The projection to SO(3) is done in NumPy for both, so the two
 give the same rotations. A model is ``posenet.pt`` (a ``state_dict``, loaded with
 ``weights_only=True``) plus ``posenet.json`` (its config); ``posenet.onnx`` optional.
+
+:class:`OrienterEnsemble` runs several models on the same crops and averages their facing
+directions (the only part of the rotation a radially symmetric flower defines): the default
+(:data:`DEFAULT_MODELS`) is the committed pair, ``posenet`` (three default-generator plants) and
+``posenet-dr`` (the same plus eight domain-randomised plants).
 """
 
 from __future__ import annotations
@@ -20,9 +26,10 @@ from ..errors import FormatError
 from ..geometry.rotations import project_to_so3
 from ..io_utils import read_json
 from .model import PoseNetConfig
-from .rotations import REPRESENTATIONS
+from .rotations import REPRESENTATIONS, minimal_rotation_np
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "assets" / "models" / "posenet.pt"
+DEFAULT_MODELS = (DEFAULT_MODEL, DEFAULT_MODEL.with_name("posenet-dr.pt"))
 BACKENDS = ("torch", "onnx", "auto")
 
 
@@ -133,3 +140,64 @@ class Orienter:
         off = np.asarray(f[:, d:d + 2], np.float64)
         self.last_seconds = time.perf_counter() - t0
         return R, off
+
+
+class OrienterEnsemble:
+    """Several :class:`Orienter` s on the same crops (their crop size and margin must agree).
+    ``predict`` -> (``R_crop_flower`` (N, 3, 3), offsets (N, 2)): the first member's rotation turned
+    (smallest rotation) so that its facing (z axis, third column) is the normalised sum of all the
+    members' facings; the twist about the facing is the first member's (unobservable for a
+    radially symmetric flower); offsets averaged. A sum that cancels (members opposed) keeps the
+    first member's. ``meta`` is the first member's (its validation error sets the estimator's
+    rotation sigma: the ensemble's own is smaller, so that is conservative)."""
+
+    def __init__(self, members):
+        members = list(members)
+        if not members:
+            raise ValueError("an ensemble needs at least one Orienter")
+        a = members[0]
+        for m in members[1:]:
+            if (m.crop_size, m.crop_margin) != (a.crop_size, a.crop_margin):
+                raise ValueError(f"ensemble members disagree on the crop: {m.path} has size {m.crop_size}, margin "
+                                 f"{m.crop_margin}; {a.path} has {a.crop_size}, {a.crop_margin}")
+        self.members = members
+        self.last_seconds = 0.0
+
+    crop_size = property(lambda self: self.members[0].crop_size)
+    crop_margin = property(lambda self: self.members[0].crop_margin)
+    meta = property(lambda self: self.members[0].meta)
+    backend = property(lambda self: self.members[0].backend)
+    paths = property(lambda self: [m.path for m in self.members])
+    path = property(lambda self: self.members[0].path)
+
+    def predict(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
+        outs = [m.predict(images) for m in self.members]
+        R0 = outs[0][0]
+        off = np.mean([o for _, o in outs], axis=0)
+        if len(R0) and len(outs) > 1:
+            z = np.sum([R[:, :, 2] for R, _ in outs], axis=0)
+            n = np.linalg.norm(z, axis=1)
+            ok = n > 1e-6
+            zt = np.where(ok[:, None], z / np.maximum(n, 1e-12)[:, None], R0[:, :, 2])
+            R0 = minimal_rotation_np(R0[:, :, 2], zt) @ R0
+        self.last_seconds = time.perf_counter() - t0
+        return R0, off
+
+
+def load_orienter(models=DEFAULT_MODEL, backend: str = "auto", threads: int | None = None):
+    """An :class:`Orienter` for one model path, an :class:`OrienterEnsemble` for a sequence of
+    several (a one-element sequence gives the plain Orienter)."""
+    if isinstance(models, (str, Path)):
+        return Orienter.load(models, backend=backend, threads=threads)
+    models = list(models)
+    if len(models) == 1:
+        return Orienter.load(models[0], backend=backend, threads=threads)
+    return OrienterEnsemble([Orienter.load(m, backend=backend, threads=threads) for m in models])
+
+
+def model_files(models, backend: str) -> list[Path]:
+    """The files a loaded model (or ensemble) runs from: the ``.onnx`` for the ONNX backend,
+    else the ``.pt``, one per model (for the model size of Table I)."""
+    models = [models] if isinstance(models, (str, Path)) else list(models)
+    return [model_paths(m)[2 if backend == "onnx" else 0] for m in models]
