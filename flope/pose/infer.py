@@ -167,7 +167,6 @@ class OrienterEnsemble:
     crop_margin = property(lambda self: self.members[0].crop_margin)
     meta = property(lambda self: self.members[0].meta)
     backend = property(lambda self: self.members[0].backend)
-    paths = property(lambda self: [m.path for m in self.members])
     path = property(lambda self: self.members[0].path)
 
     def predict(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,9 +184,9 @@ class OrienterEnsemble:
         return R0, off
 
 
-def load_orienter(models=DEFAULT_MODEL, backend: str = "auto", threads: int | None = None):
+def load_orienter(models=DEFAULT_MODELS, backend: str = "auto", threads: int | None = None):
     """An :class:`Orienter` for one model path, an :class:`OrienterEnsemble` for a sequence of
-    several (a one-element sequence gives the plain Orienter)."""
+    several (default: the committed pair; a one-element sequence gives the plain Orienter)."""
     if isinstance(models, (str, Path)):
         return Orienter.load(models, backend=backend, threads=threads)
     models = list(models)
