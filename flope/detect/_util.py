@@ -62,3 +62,33 @@ def ort_cpu_session(path: Path, threads: int = 1):
     so.intra_op_num_threads, so.inter_op_num_threads = max(int(threads), 1), 1
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def read_stage_checkpoint(path: Path, fmt: str) -> dict:
+    """A second-stage network's checkpoint (``torch.load(weights_only=True)``: tensors and plain
+    values only), with its ``format`` checked (:class:`~flope.errors.FormatError` naming the file)."""
+    import torch
+
+    from ..errors import FormatError
+
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ck, dict) or ck.get("format") != fmt:
+        raise FormatError(path, "format", f"expected {fmt!r}, got {ck.get('format') if isinstance(ck, dict) else type(ck)}")
+    return ck
+
+
+def stage_onnx_session(onnx_path: Path, backend: str, threads: int = 1):
+    """The :func:`ort_cpu_session` of a second-stage network's ``.onnx`` twin, or None to run it on
+    PyTorch: ``backend`` "torch" never, "auto" when the twin exists and onnxruntime imports,
+    "onnx" whenever the twin exists (an ImportError when onnxruntime is missing). The caller
+    raises its own error for "onnx" without a twin (None returned)."""
+    if backend not in ("auto", "onnx", "torch"):
+        raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
+    if backend == "torch" or not Path(onnx_path).is_file():
+        return None
+    if backend == "auto":
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            return None
+    return ort_cpu_session(onnx_path, threads)

@@ -36,6 +36,7 @@ import numpy as np
 
 from ..errors import FormatError
 from ..io_utils import write_bytes_atomic
+from ._util import read_stage_checkpoint, stage_onnx_session
 from .types import Detections
 from .verify import _crop_region, _to_tensor, _torch, crop_frames, verifier_crops
 
@@ -163,9 +164,7 @@ class FlowerMaskNet:
         p = Path(path) if path is not None else default_mask_net_path()
         if not p.exists():
             raise FileNotFoundError(f"{p}: no mask-net checkpoint (train one with `flope train masknet`)")
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-        if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-            raise FormatError(p, "format", f"expected {FORMAT!r}, got {ck.get('format') if isinstance(ck, dict) else type(ck)}")
+        ck = read_stage_checkpoint(p, FORMAT)
         for key in ("config", "state_dict"):
             if key not in ck:
                 raise FormatError(p, key, "missing")
@@ -174,25 +173,10 @@ class FlowerMaskNet:
         except (TypeError, ValueError) as e:
             raise FormatError(p, "config", str(e)) from e
         meta = json.loads(ck.get("meta", "{}"))
-        session = None
         onnx_path = p.with_suffix(".onnx")
-        if backend not in ("auto", "onnx", "torch"):
-            raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
-        if backend in ("auto", "onnx"):
-            try:
-                import onnxruntime  # noqa: F401
-            except ImportError:
-                if backend == "onnx":
-                    raise
-                have_ort = False
-            else:
-                have_ort = True
-            if have_ort and onnx_path.exists():
-                from ._util import ort_cpu_session
-
-                session = ort_cpu_session(onnx_path, threads)
-            elif backend == "onnx":
-                raise FileNotFoundError(f"{onnx_path}: no ONNX twin of {p} (save_mask_net writes it)")
+        session = stage_onnx_session(onnx_path, backend, threads)
+        if session is None and backend == "onnx":
+            raise FileNotFoundError(f"{onnx_path}: no ONNX twin of {p} (save_mask_net writes it)")
         net = None
         if session is None:
             net = make_mask_net(cfg.width)

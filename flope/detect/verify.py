@@ -244,15 +244,14 @@ class FlowerVerifier:
 
     @classmethod
     def load(cls, path: str | Path | None = None, backend: str = "auto", threads: int = 1) -> "FlowerVerifier":
-        torch = _torch()
+        from ._util import read_stage_checkpoint, stage_onnx_session
+
         if backend not in ("auto", "onnx", "torch"):
             raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
         p = Path(path) if path else default_verifier_path()
         if not p.is_file():
             raise FormatError(p, "<file>", "does not exist (train one with `flope train verifier`)")
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-        if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-            raise FormatError(p, "format", f"expected {FORMAT!r}, got {ck.get('format') if isinstance(ck, dict) else type(ck)}")
+        ck = read_stage_checkpoint(p, FORMAT)
         try:
             cfg = VerifierConfig(**ck["config"])
         except (KeyError, TypeError) as e:
@@ -262,14 +261,10 @@ class FlowerVerifier:
             net.load_state_dict(ck["state_dict"])
         except (KeyError, RuntimeError) as e:
             raise FormatError(p, "state_dict", f"does not match the config: {e}") from None
-        session = None
         onnx_path = p.with_suffix(".onnx")
         if backend == "onnx" and not onnx_path.is_file():
             raise FormatError(onnx_path, "<file>", "does not exist (save_verifier writes it beside the .pt)")
-        if backend != "torch" and onnx_path.is_file():
-            from ._util import ort_cpu_session
-
-            session = ort_cpu_session(onnx_path, threads)
+        session = stage_onnx_session(onnx_path, backend, threads)
         return cls(net, cfg, json.loads(ck.get("meta", "{}")), p, session)
 
     @property
