@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The renders behind the committed detector and verifier (~25 min on 2 cores, ~7 GB), in DATA
+# The renders behind the committed detector and verifier (~40 min on 2 cores, ~9 GB), in DATA
 # (default: data/). Safe to re-run: a finished scene or render is skipped, and `flope render`
 # resumes an interrupted one. Then train the verifier with the command in README.md
 # ("The second-stage verifier"). Plants: the training preset at seeds 0, 3, 4 and the
-# domain-randomised preset at seeds 7-14; the held-out plant never trains anything.
+# domain-randomised preset at seeds 7-22; the held-out plant never trains anything.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 F=${FLOPE:-.venv/bin/flope}
@@ -27,7 +27,12 @@ render "$D/plant_default0" "$D/vtr_default11" 200 11
 render "$D/plant_default3" "$D/vtr_default12" 200 12
 render "$D/plant_default4" "$D/vtr_default13" 200 13
 render "$D/plant_default0" "$D/vtr_default14" 200 14
-for s in 7 8 9 10 11 12 13 14; do
+# session 16: four more camera seeds of the training plants, eight more randomised plants
+render "$D/plant_default0" "$D/vtr_default15" 200 15
+render "$D/plant_default3" "$D/vtr_default16" 200 16
+render "$D/plant_default4" "$D/vtr_default17" 200 17
+render "$D/plant_default0" "$D/vtr_default18" 200 18
+for s in 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22; do
   scene "$D/plant_rand$s" $s --randomize
   render "$D/plant_rand$s" "$D/vtr_rand$s" 200 $s
 done

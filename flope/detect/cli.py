@@ -150,6 +150,7 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
     if commit:
         dst = default_verifier_path()
         shutil.copyfile(out, dst)
+        shutil.copyfile(out.with_suffix(".onnx"), dst.with_suffix(".onnx"))   # its ONNX twin too: never a stale one
         console.print(f"copied to {dst}")
 
 
