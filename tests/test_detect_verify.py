@@ -146,8 +146,11 @@ def test_short_real_training_run_and_threshold(rendered, tmp_path):
         train_verifier({**s, "Y": np.ones(n, bool)}, cfg, epochs=1, log=None)
 
 
-def test_train_verifier_command_writes_a_checkpoint_the_detector_uses(rendered, tmp_path):
+def test_train_verifier_command_writes_a_checkpoint_the_detector_uses(rendered, tmp_path, monkeypatch):
     from typer.testing import CliRunner
+
+    import flope.detect.verify as verify_mod
+    from flope.dataset import BopDataset
 
     from flope.cli import app
     from flope.detect import FlowerDetector
@@ -165,6 +168,20 @@ def test_train_verifier_command_writes_a_checkpoint_the_detector_uses(rendered, 
     assert det.verifier.config.threshold == v.config.threshold
     r2 = CliRunner().invoke(app, args)                       # nothing silently overwritten
     assert r2.exit_code != 0 and "exists" in r2.output
+    # --commit installs the checkpoint *and* its ONNX twin (a stale twin would run old weights)
+    committed = tmp_path / "assets" / "flower-verifier.pt"
+    committed.parent.mkdir()
+    committed.with_suffix(".onnx").write_bytes(b"stale")
+    monkeypatch.setattr(verify_mod, "default_verifier_path", lambda: committed)
+    r3 = CliRunner().invoke(app, args + ["--overwrite", "--commit"])
+    assert r3.exit_code == 0, r3.output
+    assert committed.read_bytes() == out.read_bytes()
+    assert committed.with_suffix(".onnx").read_bytes() == out.with_suffix(".onnx").read_bytes()
+    vo, vt = FlowerVerifier.load(committed, backend="onnx"), FlowerVerifier.load(committed, backend="torch")
+    rgb = BopDataset(rendered)[0].rgb
+    d = FlowerDetector(backend="onnx", threads=1, verifier=None, conf=0.02, mask_refine=False, mask_net=None)(rgb)
+    assert len(d) > 0
+    np.testing.assert_allclose(vo(rgb, d), vt(rgb, d), atol=1e-5)
 
 
 def test_onnx_and_torch_verifiers_agree(rendered):
