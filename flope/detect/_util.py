@@ -92,3 +92,14 @@ def stage_onnx_session(onnx_path: Path, backend: str, threads: int = 1):
         except ImportError:
             return None
     return ort_cpu_session(onnx_path, threads)
+
+
+def install_stage_checkpoint(src: Path, dst: Path) -> None:
+    """Copy a second-stage network's checkpoint ``src`` and its ``.onnx`` twin to ``dst`` (and
+    ``dst``'s twin), each written atomically, the twin first: ``--commit`` never leaves the new
+    checkpoint beside a stale twin that would run the old weights on ONNX Runtime."""
+    from ..io_utils import write_bytes_atomic
+
+    src, dst = Path(src), Path(dst)
+    write_bytes_atomic(dst.with_suffix(".onnx"), src.with_suffix(".onnx").read_bytes())
+    write_bytes_atomic(dst, src.read_bytes())

@@ -99,11 +99,11 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
                    threads: int = typer.Option(2), commit: bool = typer.Option(False, "--commit", help="Also copy to the committed verifier path."),
                    overwrite: bool = typer.Option(False, help="Replace an existing OUT.")) -> None:
     """Train the second-stage verifier on the student's own candidates (flope.detect.verify)."""
-    import shutil
     import time
 
     from rich.progress import Progress
 
+    from ._util import install_stage_checkpoint
     from .detector import FlowerDetector, _file_hash
     from .verify import (FlowerVerifier, VerifierConfig, build_verifier_samples, default_verifier_path, relabel_by_center,
                          save_verifier, train_verifier as train, tune_threshold)
@@ -149,9 +149,8 @@ def train_verifier(dataset: Path = typer.Argument(..., help="Training BOP datase
     console.print(f"threshold {cfg.threshold:.2f}; wrote {out}")
     if commit:
         dst = default_verifier_path()
-        shutil.copyfile(out, dst)
-        shutil.copyfile(out.with_suffix(".onnx"), dst.with_suffix(".onnx"))   # its ONNX twin too: never a stale one
-        console.print(f"copied to {dst}")
+        install_stage_checkpoint(out, dst)
+        console.print(f"copied to {dst} (and its ONNX twin)")
 
 
 @app.command("train-masknet")
@@ -168,14 +167,13 @@ def train_masknet(dataset: Path = typer.Argument(..., help="Training BOP dataset
                   threads: int = typer.Option(2), commit: bool = typer.Option(False, "--commit", help="Also copy to the committed mask-net path."),
                   overwrite: bool = typer.Option(False, help="Replace an existing OUT.")) -> None:
     """Train the second-stage mask net on the student's kept detections (flope.detect.mask_net)."""
-    import shutil
     import time
 
     import numpy as np
     import torch
     from rich.progress import Progress
 
-    from ._util import open_dataset
+    from ._util import install_stage_checkpoint, open_dataset
     from .detector import FlowerDetector, _file_hash
     from .mask_net import (MaskNetConfig, build_mask_samples, crop_dice, default_mask_net_path, input_dice,
                            save_mask_net, train_mask_net)
@@ -212,9 +210,8 @@ def train_masknet(dataset: Path = typer.Argument(..., help="Training BOP dataset
                   f"{meta['validation']['crop_dice_input']:.3f}); wrote {out}")
     if commit:
         dst = default_mask_net_path()
-        shutil.copyfile(out, dst)
-        shutil.copyfile(out.with_suffix(".onnx"), dst.with_suffix(".onnx"))
-        console.print(f"copied to {dst}")
+        install_stage_checkpoint(out, dst)
+        console.print(f"copied to {dst} (and its ONNX twin)")
 
 
 @app.command("eval")
