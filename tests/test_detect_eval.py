@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from flope.detect.evaluate import (VisibilityRule, average_precision, compare_center_methods, evaluate_detectors,
+from flope.detect.evaluate import (VisibilityRule, average_precision, miss_causes, compare_center_methods, evaluate_detectors,
                                    format_report)
 from flope.detect.matching import box_iou, hungarian, mask_dice, mask_iou
 from flope.detect.teacher import ExactTeacher
@@ -36,6 +36,20 @@ def test_overlaps_and_hungarian():
     assert hungarian(cost) == [(0, 1), (1, 0)]
     assert hungarian(cost, max_cost=1.2) == [(0, 0)]
     assert hungarian(np.zeros((0, 3))) == []
+
+
+def test_miss_causes():
+    # flowers 0, 1 true and 2 ignored; detections 0 (on flower 0, 3 px from flower 1) and 1 (on flower 2,
+    # 10 px from flower 3, a true flower)
+    D = np.array([[1.0, 90.0], [3.0, 80.0], [70.0, 1.0], [60.0, 10.0], [200.0, 200.0]])
+    true = np.array([True, True, False, True, True])
+    pairs = hungarian(D, max_cost=60)
+    assert pairs == [(0, 0), (2, 1)]
+    assert miss_causes(D, true, pairs) == {1: "neighbours_detection", 3: "ignored_flowers_detection", 4: "no_detection"}
+    # a detection within 20 px left unmatched: the assignment
+    assert miss_causes(np.array([[5.0]]), np.array([True]), []) == {0: "assignment"}
+    assert miss_causes(np.zeros((1, 0)), np.array([True]), []) == {0: "no_detection"}
+    assert miss_causes(np.array([[5.0]]), np.array([True]), [(0, 0)]) == {}
 
 
 def test_average_precision():
@@ -70,12 +84,17 @@ def test_metrics_on_known_errors(synthetic_dataset):
     for m in (e, n):
         assert sum(b["n"] for b in m["success_by_size"].values()) == m["true_flowers"]
     assert all(b["success_rate"] == 0 for b in n["success_by_size"].values() if b["n"])
+    # every miss has one cause: a detector that finds nothing misses each true flower for want of a detection
+    assert n["misses_by_cause"] == {"no_detection": n["true_flowers"], "neighbours_detection": 0,
+                                    "ignored_flowers_detection": 0, "assignment": 0}
+    assert sum(e["misses_by_cause"].values()) == e["true_flowers"] - round(e["success_rate"] * e["true_flowers"])
     # a success radius below the shift: nothing succeeds
     rep2 = evaluate_detectors(ds, {"shifted": lambda v: _shifted(exact.label(v), 2)}, success_px=5.0,
                               rule=VisibilityRule(min_visib_fract=0.9))
     assert rep2["models"]["shifted"]["success_rate"] < 0.2
     table = format_report(rep)
     assert "success rate" in table and "shifted" in table and "visib_fract >= 0.9" in table
+    assert f"{n['true_flowers']} / 0 / 0 / 0" in table
     json.dumps(rep)
 
 

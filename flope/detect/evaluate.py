@@ -14,6 +14,9 @@ dataset has another resolution):
   ``match_px`` forbidden. ``detection_error_px`` is the mean over *successful* detections
   (the paper's definition); the mean / median / p95 over all matched true flowers are also given.
 - **success rate**: fraction of true flowers whose matched detection is within ``success_px`` (20).
+  ``misses_by_cause`` counts why the others were missed (:func:`miss_causes`): no detection
+  near, a detection near but it is a neighbouring true flower's or an ignored flower's (one
+  detection on two flowers), or the assignment.
 - **precision / recall**: a detection is a true positive when matched within ``success_px``
   to a true flower; a detection matched to (or lying mostly on) an ignored flower is
   neutral; any other detection is a false positive. Recall equals the success rate.
@@ -88,6 +91,40 @@ def average_precision(scores: list[float], is_tp: list[bool], n_gt: int) -> floa
     return float(np.mean([precision[i] if i < len(precision) else 0.0 for i in idx]))
 
 
+MISS_CAUSES = ("no_detection", "neighbours_detection", "ignored_flowers_detection", "assignment")
+
+
+def miss_causes(D: np.ndarray, true: np.ndarray, pairs, success_px: float = 20.0) -> dict[int, str]:
+    """Why each missed true flower was missed, ``{flower index: cause}``, from a view's matching
+    (``D`` (G, N) centre distances, ``true`` (G,), ``pairs`` [(flower, detection)]):
+
+    - ``no_detection``: no detection's centre lies within ``success_px`` of it;
+    - ``neighbours_detection``: the nearest detection within ``success_px`` is matched to another
+      true flower (one detection on two flowers: the detector did not separate them);
+    - ``ignored_flowers_detection``: ... matched to a flower the visibility rule ignores;
+    - ``assignment``: a detection within ``success_px`` is left unmatched or the flower was
+      matched to a farther one (the one-to-one assignment preferred another pairing).
+    """
+    D = np.asarray(D, np.float64)
+    true = np.asarray(true, bool)
+    det_of = {gi: di for gi, di in pairs}
+    owner = {di: gi for gi, di in pairs}
+    out = {}
+    for gi in np.flatnonzero(true):
+        di = det_of.get(int(gi))
+        if di is not None and D[gi, di] <= success_px:
+            continue
+        near = np.flatnonzero(D[gi] <= success_px) if D.shape[1] else np.zeros(0, int)
+        if len(near) == 0:
+            out[int(gi)] = "no_detection"
+            continue
+        dn = int(near[np.argmin(D[gi, near])])
+        g2 = owner.get(dn)
+        out[int(gi)] = ("assignment" if g2 is None or g2 == gi else
+                        "neighbours_detection" if true[g2] else "ignored_flowers_detection")
+    return out
+
+
 class _Acc:
     def __init__(self):
         self.err_matched, self.err_success = [], []
@@ -96,6 +133,7 @@ class _Acc:
         self.dice_ref, self.dice_truth = [], []
         self.seconds = []
         self.sized = []  # (visible px at 1280x720, success) per true flower
+        self.miss_causes = {c: 0 for c in MISS_CAUSES}
 
 
 @dataclass
@@ -155,6 +193,8 @@ def evaluate_view(det: Detections, view, rule: VisibilityRule, acc: _Acc, succes
                 acc.err_success.append(d)
     for gi in np.flatnonzero(true):
         acc.sized.append((float(gts[gi].px_count_visib) * sx * sy, bool(hit[gi])))
+    for cause in miss_causes(D, true, pairs, success_px).values():
+        acc.miss_causes[cause] += 1
     acc.tp += int((det_state == 1).sum())
     acc.fp += int((det_state == 3).sum())
     # truth DICE for true positives
@@ -211,6 +251,7 @@ def summarize(acc: _Acc, name: str, rule: VisibilityRule, success_px: float, mat
         "dice_pairs": len(acc.dice_ref), "dice_vs_truth": _mean(acc.dice_truth),
         "ms_per_view": 1e3 * _mean(acc.seconds),
         "success_by_size": _by_size(acc.sized),
+        "misses_by_cause": dict(acc.miss_causes),
     }
 
 
@@ -266,6 +307,7 @@ ROWS = [("detection error (px, successes)", "detection_error_px", "{:.2f}"),
         ("DICE vs reference", "dice_vs_reference", "{:.3f}"), ("DICE vs truth", "dice_vs_truth", "{:.3f}"),
         ("true flowers / detections", None, None), ("ms per view", "ms_per_view", "{:.1f}")]
 SIZE_ROWS = [(f"  success, flowers of {k} visible", k) for k in ("30-300px", "300-1500px", ">=1500px")]
+MISS_ROW = "misses: none/neighbour/ignored/assign"   # the counts of MISS_CAUSES (miss_causes)
 
 
 def format_report(report: dict) -> str:
@@ -294,6 +336,11 @@ def format_report(report: dict) -> str:
             b = (m.get("success_by_size") or {}).get(k)
             cells.append("-" if not b or not b["n"] else f"{b['success_rate']:.1%} ({b['n']})")
         lines.append(label.ljust(w0) + "".join(c.rjust(cw) for c in cells))
+    cells = []
+    for m in ms:
+        mc = m.get("misses_by_cause")
+        cells.append("-" if not mc else " / ".join(str(mc.get(c, 0)) for c in MISS_CAUSES))
+    lines.append(MISS_ROW.ljust(w0) + "".join(c.rjust(cw) for c in cells))
     return "\n".join(lines)
 
 
