@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from flope.detect.evaluate import (VisibilityRule, average_precision, miss_causes, compare_center_methods, evaluate_detectors,
-                                   format_report)
+from flope.detect.evaluate import (VisibilityRule, average_precision, compare_center_methods, evaluate_detectors,
+                                   format_report, miss_causes)
 from flope.detect.matching import box_iou, hungarian, mask_dice, mask_iou
 from flope.detect.teacher import ExactTeacher
 from flope.detect.types import Detections

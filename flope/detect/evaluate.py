@@ -114,13 +114,12 @@ def miss_causes(D: np.ndarray, true: np.ndarray, pairs, success_px: float = 20.0
         di = det_of.get(int(gi))
         if di is not None and D[gi, di] <= success_px:
             continue
-        near = np.flatnonzero(D[gi] <= success_px) if D.shape[1] else np.zeros(0, int)
+        near = np.flatnonzero(D[gi] <= success_px)
         if len(near) == 0:
             out[int(gi)] = "no_detection"
             continue
-        dn = int(near[np.argmin(D[gi, near])])
-        g2 = owner.get(dn)
-        out[int(gi)] = ("assignment" if g2 is None or g2 == gi else
+        g2 = owner.get(int(near[np.argmin(D[gi, near])]))   # never gi itself: that pair would be a success
+        out[int(gi)] = ("assignment" if g2 is None else
                         "neighbours_detection" if true[g2] else "ignored_flowers_detection")
     return out
 
