@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # declared without a direct import, and why
 RUNTIME_ONLY = {"onnx": "torch.onnx.export writes the ONNX twins with it"}
 # extras left out of requirements.txt (hardware-specific backends)
-NOT_LOCKED = {"gpu", "openvino"}
+NOT_LOCKED = {"gpu"}
 
 
 def _norm(name: str) -> str:

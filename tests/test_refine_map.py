@@ -336,3 +336,54 @@ def test_a_saved_r9_map_loads_as_it_was(tmp_path, rng):
     path, _ = _saved_map(tmp_path, rng, rotation_filter="r9")
     m = FlowerMap.load(path, autosave=False)
     assert len(m.tracks) == 2 and m.config.rotation_filter == "r9"
+
+
+def _facing_stream(rng, n_true, n_frames=120):
+    """A sweep's measurements of one flower: PoseNet-only views with their axis 60° off (from
+    the side and behind, with their right side) and depth-derived views with the right axis
+    at 4° but their side flipped in 40 % of them, the PoseNet views first."""
+    from flope.geometry.rotations import rotmat_between_vectors
+
+    p = np.array([0.0, 0.0, 0.5])
+    tilt = rotmat_between_vectors(np.array([0, 0, 1.0]), np.array([np.sin(np.radians(60)), 0, np.cos(np.radians(60))]))
+    out = []
+    for k in range(n_frames):
+        depth = k >= n_frames // 2 and k % 2 == 0
+        if depth:
+            n = n_true + rng.normal(0, np.radians(3.0), 3)
+            n = -n if rng.random() < 0.4 else n
+            sigma = np.radians(4.0)
+        else:
+            n = tilt @ n_true + rng.normal(0, np.radians(8.0), 3)
+            sigma = np.radians(20.0)
+        n = n / np.linalg.norm(n)
+        out.append(Measurement(p + rng.normal(0, 0.001, 3), frame_from_z(n), np.eye(3) * 0.001 ** 2, sigma, True, 0.9,
+                               np.zeros(2), facing_from_depth=depth))
+    return out
+
+
+@pytest.mark.parametrize("depth_first", [True, False])
+def test_a_tracks_facing_comes_from_its_depth_views_on_the_side_all_views_vote(rng, depth_first):
+    n_true = np.array([0.0, 0.6, 0.8])
+    fmap = FlowerMap(MapConfig(depth_facing_min_updates=3 if depth_first else 0))
+    for k, m in enumerate(_facing_stream(rng, n_true)):
+        fmap.update([m], float(k))
+    (tr,) = fmap.confirmed()
+    err = np.degrees(np.arccos(np.clip(tr.facing_world @ n_true, -1, 1)))
+    if depth_first:
+        assert err < 4.0
+        assert np.allclose(tr.R_world_flower[:, 2], tr.facing_world)
+    else:   # one filter: PoseNet's many biased views hold the axis off and gate the plane's out
+        assert err > 10.0
+
+
+def test_the_depth_facing_filter_survives_save_and_load(tmp_path, rng):
+    n_true = np.array([0.0, 0.6, 0.8])
+    fmap = FlowerMap(MapConfig())
+    for k, m in enumerate(_facing_stream(rng, n_true, 60)):
+        fmap.update([m], float(k))
+    fmap.save(tmp_path / "map.json")
+    m2 = FlowerMap.load(tmp_path / "map.json")
+    a, b = fmap.tracks[0], m2.tracks[0]
+    assert b.rot_depth is not None and b.rot_depth.n_updates == a.rot_depth.n_updates
+    assert np.allclose(a.facing_world, b.facing_world) and np.isclose(a.sigma_r_rad, b.sigma_r_rad)

@@ -57,16 +57,13 @@ def detector_settings(detector, **values):
             setattr(detector, k, v)
 
 
-def ort_cpu_session(path: Path, threads: int = 1):
-    """An ONNX Runtime CPU session for a second-stage network: ``threads`` intra-op threads (one
-    by default: no thread pool of its own), no spin-waiting, so it does not slow the detector's
-    network running beside it."""
-    import onnxruntime as ort
+def ort_cpu_session(path: Path, threads: int = 1, engine: str = "onnxruntime"):
+    """A CPU session for a second-stage network (:func:`flope.runtime.cpu_session`): ``threads``
+    intra-op threads (one by default: no thread pool of its own), no spin-waiting, so it does not
+    slow the detector's network running beside it."""
+    from ..runtime import cpu_session
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads, so.inter_op_num_threads = max(int(threads), 1), 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return cpu_session(path, engine=engine, threads=threads)
 
 
 def read_stage_checkpoint(path: Path, fmt: str) -> dict:
@@ -152,7 +149,8 @@ def read_stage_sidecar(path: Path, fmt: str) -> dict:
     return {"config": config, "meta": checked_meta(side, obj.get("meta", {}))}
 
 
-def load_onnx_only_stage(path: Path, fmt: str, what: str, threads: int = 1) -> tuple[dict, dict, object]:
+def load_onnx_only_stage(path: Path, fmt: str, what: str, threads: int = 1,
+                         engine: str = "onnxruntime") -> tuple[dict, dict, object]:
     """``(config, meta, ONNX session)`` of a second stage from its ``.onnx`` twin and ``.json``
     sidecar alone (no PyTorch); a :class:`~flope.errors.FormatError` when either is missing."""
     from ..errors import FormatError
@@ -163,16 +161,20 @@ def load_onnx_only_stage(path: Path, fmt: str, what: str, threads: int = 1) -> t
         raise FormatError(onnx_path, "<file>", f"without PyTorch the {what} runs from its .onnx twin and .json "
                           f"sidecar, and they are not both there (install flope[ml] or re-save the {what})")
     side = read_stage_sidecar(path, fmt)
-    return side["config"], side["meta"], stage_onnx_session(onnx_path, "onnx", threads)
+    return side["config"], side["meta"], stage_onnx_session(onnx_path, "openvino" if engine == "openvino" else "onnx",
+                                                            threads)
+
+
+STAGE_BACKENDS = ("auto", "onnx", "openvino", "torch")
 
 
 def stage_onnx_session(onnx_path: Path, backend: str, threads: int = 1):
     """The :func:`ort_cpu_session` of a second-stage network's ``.onnx`` twin, or None to run it on
     PyTorch: ``backend`` "torch" never, "auto" when the twin exists and onnxruntime imports,
-    "onnx" whenever the twin exists (an ImportError when onnxruntime is missing). The caller
-    raises its own error for "onnx" without a twin (None returned)."""
-    if backend not in ("auto", "onnx", "torch"):
-        raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
+    "onnx" whenever the twin exists (an ImportError when onnxruntime is missing), "openvino" the
+    same on OpenVINO. The caller raises its own error for "onnx" without a twin (None returned)."""
+    if backend not in STAGE_BACKENDS:
+        raise ValueError(f"backend must be one of {STAGE_BACKENDS}, got {backend!r}")
     if backend == "torch" or not Path(onnx_path).is_file():
         return None
     if backend == "auto":
@@ -180,7 +182,7 @@ def stage_onnx_session(onnx_path: Path, backend: str, threads: int = 1):
             import onnxruntime  # noqa: F401
         except ImportError:
             return None
-    return ort_cpu_session(onnx_path, threads)
+    return ort_cpu_session(onnx_path, threads, "openvino" if backend == "openvino" else "onnxruntime")
 
 
 # ----------------------------------------------------------------------------- checkpoint checks

@@ -110,24 +110,24 @@ class _OnnxBackend:
 
 class _OpenVinoBackend:
     name = "openvino"
-    thread_safe = False  # the compiled model's call shares one infer request
+    thread_safe = True   # one infer request per calling thread (flope.runtime.OpenVinoSession)
 
-    def __init__(self, weights: Path, device: str | None, threads: int | None):
-        try:
-            import openvino as ov
-        except ImportError as e:
-            raise FlopeError("backend 'openvino' needs the openvino package (pip install openvino); use 'onnx' or 'torch'") from e
-        core = ov.Core()
-        cfg = {"INFERENCE_NUM_THREADS": int(threads)} if threads else {}
-        self.model = core.compile_model(str(export_onnx(weights)), "AUTO" if device is None else str(device).upper(), cfg)
-        self.meta = load_checkpoint(weights).get("meta", {})
+    def __init__(self, weights: Path, device: str | None, threads: int | None, onnx_path: Path | None = None,
+                 meta: dict | None = None):
+        from ..runtime import cpu_session
+
+        if device is not None and not str(device).lower().startswith("cpu"):
+            raise FlopeError(f"backend 'openvino' runs on the CPU here, got device {device!r}")
+        self.path = Path(onnx_path) if onnx_path else export_onnx(weights)
+        self.session = cpu_session(self.path, engine="openvino", threads=threads)
+        self.meta = dict(meta) if meta is not None else (load_checkpoint(weights).get("meta", {}) if weights else {})
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        res = self.model([x])
-        return np.asarray(res[self.model.output(0)]), np.asarray(res[self.model.output(1)])
+        y, p = self.session.run(["pred", "proto"], {"images": x})
+        return y, p
 
 
-def _resolve_second_stage(arg, cls, default_path: Path, weights_hash: str | None):
+def _resolve_second_stage(arg, cls, default_path: Path, weights_hash: str | None, backend: str = "auto"):
     """``FlowerDetector``'s ``verifier`` / ``mask_net`` argument -> a loaded ``cls`` or None (see
     its doc): None is off, an instance is used as is, ``"auto"`` is the committed file at
     ``default_path`` when it was trained for the detector's weights (its
@@ -141,20 +141,22 @@ def _resolve_second_stage(arg, cls, default_path: Path, weights_hash: str | None
     if isinstance(arg, str) and arg == "auto":
         if weights_hash is None or not default_path.is_file():
             return None
-        stage = cls.load(default_path)
+        stage = cls.load(default_path, backend=backend)
         return stage if stage.meta.get("detector_file_hash") == weights_hash else None
-    return cls.load(arg)
+    return cls.load(arg, backend=backend)
 
 
-def _resolve_second_stages(verifier, mask_net, weights: Path | None) -> tuple:
-    """(verifier, mask net) for ``FlowerDetector``; the weights are hashed once, only for "auto"."""
+def _resolve_second_stages(verifier, mask_net, weights: Path | None, engine: str = "onnxruntime") -> tuple:
+    """(verifier, mask net) for ``FlowerDetector``; the weights are hashed once, only for "auto".
+    ``engine`` "openvino": the stages loaded from files run on OpenVINO too."""
     from .mask_net import FlowerMaskNet, default_mask_net_path
     from .verify import FlowerVerifier, default_verifier_path
 
     auto = any(isinstance(a, str) and a == "auto" for a in (verifier, mask_net))
     h = _file_hash(Path(weights)) if (auto and weights is not None) else None
-    return (_resolve_second_stage(verifier, FlowerVerifier, default_verifier_path(), h),
-            _resolve_second_stage(mask_net, FlowerMaskNet, default_mask_net_path(), h))
+    b = "openvino" if engine == "openvino" else "auto"
+    return (_resolve_second_stage(verifier, FlowerVerifier, default_verifier_path(), h, b),
+            _resolve_second_stage(mask_net, FlowerMaskNet, default_mask_net_path(), h, b))
 
 
 # ----------------------------------------------------------------------------- pre / post
@@ -182,7 +184,8 @@ class FlowerDetector:
     """YOLO-seg flower detector. ``detect(rgb)`` -> :class:`Detections` at ``rgb``'s resolution.
 
     ``weights``: flope detector checkpoint (default: the committed student). ``backend``:
-    ``"torch"``, ``"onnx"`` (ONNX Runtime; exported on first use) or ``"openvino"``.
+    ``"torch"``, ``"onnx"`` (ONNX Runtime; exported on first use) or ``"openvino"`` (the same ONNX
+    twin on OpenVINO's CPU plugin, its verifier and mask net too: :mod:`flope.runtime`).
     ``imgsz``: long side of the network input (default: the training imgsz in the checkpoint).
     ``conf``, ``iou``, ``max_det``: score threshold and NMS IoU threshold (default: the
     checkpoint's ``meta["conf"]`` / ``meta["iou"]``, chosen on a validation render of the training
@@ -219,7 +222,7 @@ class FlowerDetector:
         elif backend == "onnx":
             self.backend = _OnnxBackend(self.weights, device, threads, Path(onnx_path) if onnx_path else None, meta)
         else:
-            self.backend = _OpenVinoBackend(self.weights, device, threads)
+            self.backend = _OpenVinoBackend(self.weights, device, threads, Path(onnx_path) if onnx_path else None, meta)
         meta = getattr(self.backend, "meta", {}) or {}
         self.imgsz = int(imgsz or meta.get("imgsz", 640))
         conf = conf if conf is not None else meta.get("conf", 0.25)
@@ -228,7 +231,8 @@ class FlowerDetector:
         self.center_method = center_method
         self.mask_refine = bool(mask_refine)
         self.refine_config = refine_config or GuidedRefineConfig()
-        self.verifier, self.mask_net = _resolve_second_stages(verifier, mask_net, self.weights)
+        self.verifier, self.mask_net = _resolve_second_stages(verifier, mask_net, self.weights,
+                                                              "openvino" if backend == "openvino" else "onnxruntime")
         self.verifier_centers = bool(verifier_centers)
         self.last_timing: dict[str, float] = {}
 

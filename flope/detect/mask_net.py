@@ -165,7 +165,8 @@ class FlowerMaskNet:
         if not p.exists():
             raise FileNotFoundError(f"{p}: no mask-net checkpoint (train one with `flope train masknet`)")
         if backend != "torch" and not torch_available():   # inference-only install: the twin + sidecar
-            config, meta, session = load_onnx_only_stage(p, FORMAT, "mask net", threads)
+            config, meta, session = load_onnx_only_stage(p, FORMAT, "mask net", threads,
+                                                         "openvino" if backend == "openvino" else "onnxruntime")
             return cls(None, MaskNetConfig(**config), meta, p, session)
         torch = _torch()
         ck = read_stage_checkpoint(p, FORMAT)
@@ -179,7 +180,7 @@ class FlowerMaskNet:
         meta = json.loads(ck.get("meta", "{}"))
         onnx_path = p.with_suffix(".onnx")
         session = stage_onnx_session(onnx_path, backend, threads)
-        if session is None and backend == "onnx":
+        if session is None and backend in ("onnx", "openvino"):
             raise FileNotFoundError(f"{onnx_path}: no ONNX twin of {p} (save_mask_net writes it)")
         net = None
         if session is None:

@@ -229,15 +229,15 @@ class FlowerVerifier:
 
     @classmethod
     def load(cls, path: str | Path | None = None, backend: str = "auto", threads: int = 1) -> "FlowerVerifier":
-        from ._util import read_stage_checkpoint, stage_onnx_session, torch_available
+        from ._util import STAGE_BACKENDS, read_stage_checkpoint, stage_onnx_session, torch_available
 
-        if backend not in ("auto", "onnx", "torch"):
-            raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
+        if backend not in STAGE_BACKENDS:
+            raise ValueError(f"backend must be one of {STAGE_BACKENDS}, got {backend!r}")
         p = Path(path) if path else default_verifier_path()
         if not p.is_file():
             raise FormatError(p, "<file>", "does not exist (train one with `flope train verifier`)")
         if backend != "torch" and not torch_available():   # inference-only install: the twin + sidecar
-            return cls._load_onnx_only(p, threads)
+            return cls._load_onnx_only(p, threads, backend)
         ck = read_stage_checkpoint(p, FORMAT)
         try:
             cfg = VerifierConfig(**ck["config"])
@@ -249,16 +249,17 @@ class FlowerVerifier:
         except (KeyError, RuntimeError) as e:
             raise FormatError(p, "state_dict", f"does not match the config: {e}") from None
         onnx_path = p.with_suffix(".onnx")
-        if backend == "onnx" and not onnx_path.is_file():
+        if backend in ("onnx", "openvino") and not onnx_path.is_file():
             raise FormatError(onnx_path, "<file>", "does not exist (save_verifier writes it beside the .pt)")
         session = stage_onnx_session(onnx_path, backend, threads)
         return cls(net, cfg, json.loads(ck.get("meta", "{}")), p, session)
 
     @classmethod
-    def _load_onnx_only(cls, p: Path, threads: int) -> "FlowerVerifier":
+    def _load_onnx_only(cls, p: Path, threads: int, backend: str = "auto") -> "FlowerVerifier":
         from ._util import load_onnx_only_stage
 
-        config, meta, session = load_onnx_only_stage(p, FORMAT, "verifier", threads)
+        config, meta, session = load_onnx_only_stage(p, FORMAT, "verifier", threads,
+                                                     "openvino" if backend == "openvino" else "onnxruntime")
         return cls(None, VerifierConfig(**config), meta, p, session)
 
     @property

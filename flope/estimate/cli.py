@@ -106,6 +106,11 @@ def estimate(
     imgsz: Optional[int] = typer.Option(None, "--imgsz", help="Detector input size (default: the model folder's "
                                                               "scaled by the frame width / 1280, its training scale)."),
     threads: Optional[int] = typer.Option(1, "--threads", help="CPU threads per network (1 is fastest on shared cores)."),
+    engine: str = typer.Option("onnxruntime", "--engine", help="Inference engine of every network: onnxruntime "
+                                                               "(float32) or openvino (bf16 on CPUs that have it; "
+                                                               "flope[openvino])."),
+    workers: int = typer.Option(1, "--detect-workers", help="Frames detected at once (2 keeps two cores busy when "
+                                                            "the detector is the slowest stage)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the results of an earlier run in --out."),
 ) -> None:
     """Run recordings or a live camera through the estimator P(I, D) and the flower map."""
@@ -114,7 +119,8 @@ def estimate(
 
     cfg = EstimateConfig(overlay_every=overlay_every, video=video, video_fps=video_fps, mcap=mcap, view=view,
                          view_host=host, view_port=port, max_frames=max_frames, checkpoint_every=checkpoint_every,
-                         map_flowers=flowers, detector_imgsz=imgsz, threads=threads, overwrite=overwrite)
+                         map_flowers=flowers, detector_imgsz=imgsz, threads=threads, engine=engine,
+                         detect_workers=workers, overwrite=overwrite)
     cfg.validate()
     options = parse_source_options(source_option)
     folder = resolve_models(models)          # a bad folder is reported before the source is opened

@@ -76,6 +76,7 @@ class EstimateConfig:
     view_port: int = 8080
     threads: int | None = 1          # CPU threads per network
     backend: str = "auto"            # PoseNet backend: onnx, torch, auto
+    engine: str = "onnxruntime"      # every network on onnxruntime or openvino (flope.runtime)
     # the student's input size; None: the model folder's scaled by the first frame's width / 1280
     # (the scale it was trained at, as flope pollinate does), when run_estimate builds the estimator
     detector_imgsz: int | None = None
@@ -105,6 +106,9 @@ class EstimateConfig:
             bad("detector_imgsz", "must be in [32, 4096]")
         if not 0 <= self.view_port <= 65535:
             bad("view_port", "must be in [0, 65535]")
+        from ..runtime import ENGINES
+        if self.engine not in ENGINES:
+            bad("engine", f"must be one of {', '.join(ENGINES)}, got {self.engine!r}")
 
     def to_json(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("map", "estimator")}
@@ -166,7 +170,12 @@ def _pct(v: list, qs=(50, 95)) -> dict:
 
 def _models_info(folder, estimator) -> dict:
     det = getattr(estimator, "detector", None)
+    from ..runtime import session_precision
+
+    sess = getattr(getattr(det, "backend", None), "session", None)
     info = {"detector_imgsz": getattr(det, "imgsz", None),
+            "detector_backend": getattr(det, "backend_name", None),
+            "detector_precision": session_precision(sess) if sess is not None else None,
             "detector_verifier": getattr(getattr(det, "verifier", None), "path", None) is not None,
             "detector_mask_net": getattr(getattr(det, "mask_net", None), "path", None) is not None}
     if folder is None:
@@ -197,7 +206,8 @@ def run_estimate(source, out: str | Path, config: EstimateConfig | None = None, 
         from ..models import resolve_models
 
         folder = resolve_models(models)
-        estimator = Estimator.from_models(folder, backend=cfg.backend, threads=cfg.threads, config=cfg.estimator)
+        estimator = Estimator.from_models(folder, backend=cfg.backend, threads=cfg.threads, config=cfg.estimator,
+                                          engine=cfg.engine)
     elif models is not None:
         from ..models import resolve_models
 

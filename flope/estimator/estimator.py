@@ -248,16 +248,21 @@ class Estimator:
 
     @classmethod
     def from_models(cls, models=None, detector=None, backend: str = "auto", threads: int | None = None,
-                    config: EstimatorConfig = EstimatorConfig()) -> "Estimator":
+                    config: EstimatorConfig = EstimatorConfig(), engine: str = "onnxruntime") -> "Estimator":
         """The estimator of a model folder (:class:`~flope.models.ModelFolder` or its path; None:
         the committed default): its PoseNet(s) and, unless ``detector`` is given (a callable,
-        or ``False`` for none), its student detector with the folder's verifier and mask net."""
+        or ``False`` for none), its student detector with the folder's verifier and mask net.
+        ``engine`` (:mod:`flope.runtime`): "onnxruntime", or "openvino" for every network (then
+        ``backend`` is not used)."""
         from ..models import resolve_models
+        from ..runtime import check_engine
 
         folder = resolve_models(models)
+        ov = check_engine(engine) == "openvino"
         if detector is None:
-            detector = folder.build_detector(backend="onnx", threads=threads)
-        return cls(load_orienter(folder.posenet_paths, backend=backend, threads=threads), detector or None, config)
+            detector = folder.build_detector(backend="openvino" if ov else "onnx", threads=threads)
+        return cls(load_orienter(folder.posenet_paths, backend="openvino" if ov else backend, threads=threads),
+                   detector or None, config)
 
     def __call__(self, rgb, depth_m, K, world_from_camera, detections=None) -> EstimatorResult:
         return self.estimate(rgb, depth_m, K, world_from_camera, detections)

@@ -120,7 +120,7 @@ class ModelFolder:
 
         kw = self.detector_kwargs()
         d = self.detector
-        if backend == "onnx" and d.onnx is not None and {"imgsz", "conf", "iou"} <= set(d.params):
+        if backend in ("onnx", "openvino") and d.onnx is not None and {"imgsz", "conf", "iou"} <= set(d.params):
             kw.update(onnx_path=d.onnx, meta={k: d.params[k] for k in ("imgsz", "conf", "iou")})
         return FlowerDetector(backend=backend, **{**kw, **kwargs})
 

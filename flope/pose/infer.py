@@ -31,7 +31,7 @@ from ..models import DEFAULT_MODELS_DIR
 
 DEFAULT_MODEL = DEFAULT_MODELS_DIR / "posenet.pt"
 DEFAULT_MODELS = (DEFAULT_MODEL, DEFAULT_MODEL.with_name("posenet-dr.pt"))
-BACKENDS = ("torch", "onnx", "auto")
+BACKENDS = ("torch", "onnx", "openvino", "auto")
 
 
 def features_to_rotmat_np(feat: np.ndarray, representation: str) -> np.ndarray:
@@ -85,17 +85,13 @@ class Orienter:
         cfg = PoseNetConfig.from_json(meta["model"], js)
         if backend == "auto":
             backend = "onnx" if ox.exists() else "torch"
-        if backend == "onnx":
+        if backend in ("onnx", "openvino"):
             if not ox.exists():
                 raise FormatError(ox, "<file>", "ONNX model missing (use backend='torch' or re-export)")
-            import onnxruntime as ort
+            from ..runtime import cpu_session
 
-            so = ort.SessionOptions()
-            if threads:
-                so.intra_op_num_threads = int(threads)
-                so.inter_op_num_threads = 1
-            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            sess = ort.InferenceSession(str(ox), so, providers=["CPUExecutionProvider"])
+            sess = cpu_session(ox, engine="openvino" if backend == "openvino" else "onnxruntime", threads=threads,
+                               spin=True)
             return cls(cfg, "onnx", session=sess, meta=meta, path=ox)
         import torch
 

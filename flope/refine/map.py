@@ -31,7 +31,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..geometry.camera import PinholeCamera
 from ..io_utils import write_json_atomic
-from .filters import (CHI2_3_999, DEFAULT_ROTATION_FILTER, PositionKF, make_rotation_filter,
+from .filters import (CHI2_3_999, DEFAULT_ROTATION_FILTER, FLIP_Z, PositionKF, make_rotation_filter,
                       rotation_filter_from_json)
 from .measurement import MeasurementLike, truth_id
 
@@ -89,6 +89,11 @@ class MapConfig:
     # render, benchmarks/bench_depth_view_angle.py); uncorrected, the back views an arm takes
     # of its neighbours' flowers pulled their tracks mm off at a 1 mm sigma. False: as measured
     range_bias_correction: bool = True
+    # a track's facing from its depth-derived views alone (the petal plane's normal:
+    # ``facing_from_depth``) once it has this many of them, else from all its views: PoseNet's
+    # facing alone is far less certain than its stated sigma from the side or behind, and on a
+    # sweep its many side views outvoted and then gated out the plane's; 0: one filter for all
+    depth_facing_min_updates: int = 3
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -114,18 +119,43 @@ class FlowerTrack:
     # (flower->camera unit direction (world), share of the flower the view's mask showed) of
     # its depth-valid views, last 64: from which sides leaves hide it (visibility_toward)
     seen_from: list = field(default_factory=list)
+    # the facing filter of its depth-derived views only (MapConfig.depth_facing_min_updates)
+    rot_depth: object | None = None
+    depth_min_updates: int = 0
 
     @property
     def position_world(self) -> np.ndarray:
         return self.pos.x.copy()
 
     @property
+    def facing_filter(self):
+        """The filter the track's facing is read from: its depth-derived one once that has
+        ``depth_min_updates`` updates, else the one of all its views."""
+        r = self.rot_depth
+        if r is not None and self.depth_min_updates > 0 and r.n_updates >= self.depth_min_updates:
+            return r
+        return self.rot
+
+    def _reversed_depth_side(self, f) -> bool:
+        """Whether the depth-only filter ``f`` faces the wrong way: the side is the one all the
+        votes give, those of the all-views filter (PoseNet's sign from behind is right far more
+        often than a petal plane's cup) counted on the axis they share with ``f``."""
+        a = self.rot
+        same = float(f.facing @ a.facing) >= 0.0
+        return float(f.sign_votes) + (1.0 if same else -1.0) * float(a.sign_votes) < 0.0
+
+    @property
     def facing_world(self) -> np.ndarray:
-        return self.rot.facing
+        f = self.facing_filter
+        n = f.facing
+        return -n if (f is not self.rot and self._reversed_depth_side(f)) else n
 
     @property
     def R_world_flower(self) -> np.ndarray:
-        return self.rot.R_world_flower
+        """The facing filter's rotation, on the side all views voted for (``_reversed_depth_side``)."""
+        f = self.facing_filter
+        R = f.R_world_flower
+        return R @ FLIP_Z if (f is not self.rot and self._reversed_depth_side(f)) else R
 
     @property
     def sigma_p_m(self) -> float:
@@ -133,7 +163,7 @@ class FlowerTrack:
 
     @property
     def sigma_r_rad(self) -> float:
-        return self.rot.sigma_rad
+        return self.facing_filter.sigma_rad
 
     def visibility_toward(self, view_dir: np.ndarray, cone_deg: float = 20.0) -> float:
         """Mean share of the flower that this track's views from within ``cone_deg`` of
@@ -148,7 +178,8 @@ class FlowerTrack:
     def side_votes(self) -> float | None:
         """How many more of this track's views showed its flower's facing on the track's side
         than reversed (``MapConfig.rotation_sign_vote``); None when its filter does not vote."""
-        return float(self.rot.sign_votes) if getattr(self.rot.gate, "sign_vote", False) else None
+        r = self.facing_filter
+        return float(r.sign_votes) if getattr(r.gate, "sign_vote", False) else None
 
     def confidence(self, cfg: MapConfig) -> float:
         a = (self.sigma_p_m / cfg.sigma_p_ref_m) ** 2 + (self.sigma_r_rad / cfg.sigma_r_ref_rad) ** 2
@@ -173,7 +204,9 @@ class FlowerTrack:
                 "attempts": self.attempts, "view_dirs": [list(map(float, v)) for v in self.view_dirs],
                 "truth_votes": {str(k): v for k, v in self.truth_votes.items()},
                 "clean": self.clean.to_json() if self.clean is not None else None, "clean_t": self.clean_t,
-                "seen_from": [list(map(float, v)) for v in self.seen_from]}
+                "seen_from": [list(map(float, v)) for v in self.seen_from],
+                "rot_depth": self.rot_depth.to_json() if self.rot_depth is not None else None,
+                "depth_min_updates": self.depth_min_updates}
 
     @classmethod
     def from_json(cls, d: dict) -> "FlowerTrack":
@@ -183,7 +216,9 @@ class FlowerTrack:
                    [np.asarray(v, float) for v in d["view_dirs"]],
                    {int(k): int(v) for k, v in d["truth_votes"].items()},
                    PositionKF.from_json(d["clean"]) if d.get("clean") else None, float(d.get("clean_t", 0.0)),
-                   [list(map(float, v)) for v in d.get("seen_from", [])])
+                   [list(map(float, v)) for v in d.get("seen_from", [])],
+                   rotation_filter_from_json(d["rot_depth"]) if d.get("rot_depth") else None,
+                   int(d.get("depth_min_updates", 0)))
 
 
 class FlowerMap:
@@ -207,6 +242,8 @@ class FlowerMap:
         tr.pos.inflate(sigma_p_m)
         if sigma_r_rad > 0:
             tr.rot.inflate(sigma_r_rad)
+            if tr.rot_depth is not None:
+                tr.rot_depth.inflate(sigma_r_rad)
 
     def active(self) -> list[FlowerTrack]:
         return [t for t in self.tracks.values() if t.status != DROPPED]
@@ -235,7 +272,8 @@ class FlowerMap:
                                                                    q_m2_per_s=self.config.position_q_m2_per_s),
                          make_rotation_filter(self.config.rotation_filter, np.asarray(m.R_world_flower, float),
                                               float(m.rot_sigma_rad), sign_vote=self.config.rotation_sign_vote),
-                         born_t=t, last_t=t)
+                         born_t=t, last_t=t, depth_min_updates=int(self.config.depth_facing_min_updates))
+        self._update_depth_facing(tr, m)
         if view_dir is not None:
             tr.view_dirs.append(view_dir)
         tid = truth_id(m)
@@ -243,6 +281,17 @@ class FlowerMap:
         self.tracks[tr.id] = tr
         self.next_id += 1
         return tr
+
+    def _update_depth_facing(self, tr: FlowerTrack, m: MeasurementLike) -> None:
+        """Feed a depth-derived facing to the track's depth-only filter (MapConfig)."""
+        if self.config.depth_facing_min_updates <= 0 or not bool(getattr(m, "facing_from_depth", False)):
+            return
+        R = np.asarray(m.R_world_flower, float)
+        if tr.rot_depth is None:
+            tr.rot_depth = make_rotation_filter(self.config.rotation_filter, R, float(m.rot_sigma_rad),
+                                                sign_vote=self.config.rotation_sign_vote)
+        else:
+            tr.rot_depth.update(R, float(m.rot_sigma_rad))
 
     def _visible(self, tr: FlowerTrack, camera: PinholeCamera, world_from_camera: np.ndarray,
                  depth: np.ndarray | None) -> bool:
@@ -283,6 +332,8 @@ class FlowerMap:
         for tr in active:
             tr.pos.predict(dt)
             tr.rot.predict(dt)
+            if tr.rot_depth is not None:
+                tr.rot_depth.predict(dt)
         cam_pos = None if world_from_camera is None else np.asarray(world_from_camera, float)[:3, 3]
         pairs: list[tuple[int, int]] = []
         used_tracks: set[int] = set()
@@ -355,6 +406,7 @@ class FlowerMap:
                 tr.pos.update(x, self._meas_cov(m))
                 self._note_view(tr, m, view_dir, camera, world_from_camera, x)
             tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
+            self._update_depth_facing(tr, m)
             tr.hits += 1
             tr.consecutive_misses = 0
             tr.last_t = t
@@ -442,7 +494,7 @@ class FlowerMap:
                     moved = keep.consecutive_misses >= self.config.displaced_after_misses and not drop.pollinated
                     if d < self.config.pollinated_merge_dist_m or (moved and d < self.config.displaced_merge_dist_m):
                         if moved and drop.last_t >= keep.last_t:
-                            keep.pos, keep.rot = drop.pos, drop.rot   # the flower is where it is seen now
+                            keep.pos, keep.rot, keep.rot_depth = drop.pos, drop.rot, drop.rot_depth   # where it is seen now
                             keep.clean, keep.clean_t = drop.clean, drop.clean_t
                             keep.consecutive_misses = 0
                             keep.last_t = drop.last_t

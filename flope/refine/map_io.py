@@ -123,6 +123,10 @@ def _check_track(r: _Reader, d, field: str) -> None:
     r.num(r.key(d, "id", field), f"{field}.id", lo=0, integer=True)
     _check_kf(r, r.key(d, "pos", field), f"{field}.pos")
     _check_rot(r, r.key(d, "rot", field), f"{field}.rot")
+    if d.get("rot_depth") is not None:
+        _check_rot(r, d["rot_depth"], f"{field}.rot_depth")
+    if "depth_min_updates" in d:
+        r.num(d["depth_min_updates"], f"{field}.depth_min_updates", lo=0, integer=True)
     if r.key(d, "status", field) not in _STATUSES:
         r.fail(f"{field}.status", f"expected one of {_STATUSES}, got {d['status']!r}"[:200])
     for k in ("hits", "misses", "consecutive_misses", "attempts"):
