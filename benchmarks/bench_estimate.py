@@ -9,8 +9,11 @@ plant.
    around it (``flope.testing.views.helix_poses``: two turns, 25 cm outside the flowers'
    reach, lowest to highest flower) at each size, with simulated D405 depth, and written as a
    FloPE recording folder (``WORK/rec_WxH_N``, PNG + 0.1 mm depth + pose files; reused when
-   complete). Frames are read through ``flope.sources.open_source`` (the folder reader of
-   ``flope estimate``), or a minimal reader of the same files when flope.sources is missing.
+   complete), then as a ROS 2 MCAP bag of the RealSense driver's topics (``WORK/bag_WxH_N``:
+   ``rgb8`` colour, aligned ``16UC1`` depth in mm, ``CameraInfo``, the pose on ``/tf``; written
+   with rosbags' writer), which the runs read (``--source folder``: the folder). Frames are
+   read through ``flope.sources.open_source`` (the readers of ``flope estimate``), or a minimal
+   reader of the folder when flope.sources is missing.
 2. Speed, student path (the model folder's student detector, verifier and mask net and its
    PoseNets, once per inference engine of ``--engines`` (:mod:`flope.runtime`; the first is the
    baseline the others' FPS is divided by); one thread per network, ``--detect-workers`` frames
@@ -88,7 +91,26 @@ def open_frames(folder: Path):
         from flope.sources import open_source
     except ImportError:
         return _RecordingReader(folder, 1e-4)
+    if (folder / "metadata.yaml").is_file():          # a ROS 2 bag
+        return open_source(folder)
     return open_source(folder, depth_scale=1e-4)
+
+
+def make_bag(rec: Path, bag: Path) -> Path:
+    """The recording as a ROS 2 MCAP bag of the RealSense driver's topics (unless done)."""
+    import shutil
+
+    from flope.testing.bags import write_realsense_bag
+
+    done = bag.with_name(bag.name + ".complete")
+    if done.exists() and bag.is_dir():
+        return bag
+    shutil.rmtree(bag, ignore_errors=True)
+    src = open_frames(rec)
+    write_realsense_bag(bag, ((f.rgb, f.depth_m, f.K, f.world_from_camera) for f in src), kind="mcap")
+    src.close()
+    done.write_text("ok\n")
+    return bag
 
 
 def make_recording(scene, poses, w: int, h: int, folder: Path) -> list[list[int]]:
@@ -176,6 +198,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="CPU threads per network.")
     ap.add_argument("--plant-seed", type=int, default=1, help="Seed of the held-out plant (1 for the report; "
                                                               "others to tune on).")
+    ap.add_argument("--source", choices=("bag", "folder"), default="bag",
+                    help="Read the sweep from a ROS 2 MCAP bag (the RealSense driver's topics, depth in mm) or "
+                         "from the recording folder.")
     ap.add_argument("--engines", default="onnxruntime,openvino",
                     help="Inference engines, the first the baseline (flope.runtime: onnxruntime, openvino).")
     ap.add_argument("--detect-workers", type=int, default=2, help="Frames detected at once (flope estimate "
@@ -197,11 +222,13 @@ def main() -> None:
     engines = [e for e in args.engines.split(",") if e]
     ests = {e: Estimator.from_models(args.models, backend="onnx", threads=args.threads, engine=e) for e in engines}
     train_imgsz = ests[engines[0]].detector.imgsz
-    report = {"frames": args.frames, "cpu_cores": os.cpu_count(), "threads_per_network": args.threads,
+    report = {"frames": args.frames, "source": args.source, "cpu_cores": os.cpu_count(), "threads_per_network": args.threads,
               "detect_workers": args.detect_workers, "baseline": engines[0], "sizes": {}}
     for i, (w, h) in enumerate(sizes):
-        rec = args.work / (f"rec_{w}x{h}_{args.frames}" + ("" if args.plant_seed == 1 else f"_seed{args.plant_seed}"))
-        visible = make_recording(scene, poses, w, h, rec)
+        tag = f"{w}x{h}_{args.frames}" + ("" if args.plant_seed == 1 else f"_seed{args.plant_seed}")
+        visible = make_recording(scene, poses, w, h, args.work / f"rec_{tag}")
+        rec = args.work / f"rec_{tag}" if args.source == "folder" else make_bag(args.work / f"rec_{tag}",
+                                                                                args.work / f"bag_{tag}")
         src = open_frames(rec)
         f0 = next(iter(src))
         src.close()

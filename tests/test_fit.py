@@ -312,6 +312,10 @@ def test_fit_end_to_end_killed_resumed_refused(tmp_path):
     assert d["f1"] == max(d["fit_f1"], d["committed_f1"])
     assert {"fit", "without_fit"} <= set(m["table1_test"])
     assert m["table1_test"]["fit"]["student"]["n_views"] == 2
+    # the estimator settings: the candidate with the lowest validation rotation error, in the folder
+    cands = [c for c in val["estimator_settings"] if c["rot_mean_deg"] is not None]
+    assert len(val["estimator_settings"]) == 3 and cands
+    assert folder.estimator == min(cands, key=lambda c: c["rot_mean_deg"])["settings"]
     assert folder.trained_on["renders"]["train"] == {"seed": 100, "views": 8}
     assert folder.trained_on["scene_sha256"]["gaussians.ply"] == st["args"]["scene_sha256"]["gaussians.ply"]
     assert "flope fit" in folder.command and "--hours 0.05" in folder.command

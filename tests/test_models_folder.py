@@ -56,6 +56,10 @@ def test_write_then_read_round_trip(tmp_path):
     (lambda o: o["posenet"][0].pop("config"), "posenet[0].config"),
     (lambda o: o.update(metrics={"a": float("nan")}), "metrics.a"),
     (lambda o: o.pop("detector"), "detector"),
+    (lambda o: o.update(estimator={"orientation": "magic"}), "estimator.orientation"),
+    (lambda o: o.update(estimator={"cup_sign": "yes"}), "estimator.cup_sign"),
+    (lambda o: o.update(estimator={"plane_trim_m": 1.0}), "estimator.plane_trim_m"),
+    (lambda o: o.update(estimator=[1]), "estimator"),
 ])
 def test_bad_folders_are_refused_naming_the_field(tmp_path, edit, field):
     d = _copy_default(tmp_path)
@@ -80,3 +84,19 @@ def test_missing_folder_and_file(tmp_path):
     with pytest.raises(FormatError, match="models.json"):
         read_model_folder(tmp_path)
     assert MODELS_FORMAT == "flope.models/1"
+
+
+def test_a_folders_estimator_settings_reach_the_estimator(tmp_path):
+    import math
+
+    from flope.estimator import Estimator
+    from flope.estimator.estimator import EstimatorConfig
+
+    d = _copy_default(tmp_path)
+    _edit(d, lambda o: o.update(estimator={"orientation": "net", "cup_sign": False}))
+    folder = read_model_folder(d)
+    assert folder.estimator == {"orientation": "net", "cup_sign": False}
+    est = Estimator.from_models(d, detector=False, threads=1, config=EstimatorConfig(min_score=0.3))
+    assert est.config.orientation == "net" and math.isinf(est.config.cup_min_m) and est.config.min_score == 0.3
+    default = Estimator.from_models(None, detector=False, threads=1)
+    assert default.config.orientation == "depth+net" and default.config.cup_min_m == EstimatorConfig().cup_min_m

@@ -64,7 +64,7 @@ def write_frame(bw, topics, st, v, color="rgb8", depth="16UC1", info=True, depth
         bw.write(dt + "/compressedDepth", log + 4 * MS,
                  m.compressed(st + depth_dt, compressed_depth(v["depth_mm"]), "16UC1; compressedDepth png"))
     if info:
-        bw.write(it, log, m.camera_info(st, v["K"]))
+        bw.write(it, log, m.camera_info(st, v["K"], W, H))
 
 
 def write_bag(path, kind, views, color="rgb8", depth="16UC1", topics=None, tf=True, info=True, early=False):

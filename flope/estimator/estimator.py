@@ -253,7 +253,8 @@ class Estimator:
         the committed default): its PoseNet(s) and, unless ``detector`` is given (a callable,
         or ``False`` for none), its student detector with the folder's verifier and mask net.
         ``engine`` (:mod:`flope.runtime`): "onnxruntime", or "openvino" for every network (then
-        ``backend`` is not used)."""
+        ``backend`` is not used). The folder's ``estimator`` settings (chosen for its plant by
+        ``flope fit``) are applied over ``config``."""
         from ..models import resolve_models
         from ..runtime import check_engine
 
@@ -262,7 +263,7 @@ class Estimator:
         if detector is None:
             detector = folder.build_detector(backend="openvino" if ov else "onnx", threads=threads)
         return cls(load_orienter(folder.posenet_paths, backend="openvino" if ov else backend, threads=threads),
-                   detector or None, config)
+                   detector or None, folder.estimator_config(config))
 
     def __call__(self, rgb, depth_m, K, world_from_camera, detections=None) -> EstimatorResult:
         return self.estimate(rgb, depth_m, K, world_from_camera, detections)

@@ -230,11 +230,11 @@ def evaluate_table1(scene_or_dataset: str | Path, out_dir: str | Path, cfg: Eval
     views = [ds[i] for i in idx]  # load once: the timing measures the estimator, not JPEG decoding
     folder = resolve_models(models)
     pose_models = posenet or folder.posenet_paths
-    est = Estimator.default(model=pose_models, backend=backend, threads=threads)
+    est = Estimator.default(model=pose_models, backend=backend, threads=threads, config=folder.estimator_config())
     files = model_files(pose_models, est.orienter.backend)
     pose_bytes = _file_bytes(*files)
     report = {"format": "flope.table1/1", "dataset": str(getattr(ds, "root", scene_or_dataset)), "config": asdict(cfg),
-              "models": str(folder.root), "posenet": ", ".join(str(f) for f in files), "posenet_backend": est.orienter.backend, "paths": {}, "paper": PAPER,
+              "models": str(folder.root), "estimator_settings": dict(folder.estimator), "posenet": ", ".join(str(f) for f in files), "posenet_backend": est.orienter.backend, "paths": {}, "paper": PAPER,
               "targets": TARGETS, "notes": []}
     accs = {}
     if "teacher" in paths:
@@ -274,6 +274,36 @@ def evaluate_table1(scene_or_dataset: str | Path, out_dir: str | Path, cfg: Eval
     _histograms(accs, out)
     log(md)
     return report
+
+
+#: the estimator settings ``choose_estimator_settings`` compares (a model folder's ``estimator``)
+ESTIMATOR_CANDIDATES = ({"orientation": "depth+net", "cup_sign": True},
+                        {"orientation": "depth+net", "cup_sign": False},
+                        {"orientation": "net"})
+
+
+def choose_estimator_settings(views, orienter, cfg: EvalConfig = EvalConfig(),
+                              candidates=ESTIMATOR_CANDIDATES) -> dict:
+    """The estimator settings (a model folder's ``estimator`` field) with the lowest mean
+    rotation error on ``views`` (validation views of the plant, never the test ones), on the
+    exact teacher's detections so only the orientation differs. Returns ``{"chosen": settings,
+    "candidates": [{"settings", "rot_mean_deg", "rot_median_deg", "pose_success_pct"}, ...]}``."""
+    from ..detect.teacher import ExactTeacher
+    from ..models.folder import estimator_config
+    from .estimator import Estimator
+
+    teacher = ExactTeacher()
+    dets = [teacher.label(v) for v in views]
+    by_id = {id(v): d for v, d in zip(views, dets)}
+    rows = []
+    for c in candidates:
+        s, _ = run_path(views, lambda v: by_id[id(v)], Estimator(orienter, None, estimator_config(c)), cfg, 0)
+        r = s.get("rot_err_deg") or {}
+        rows.append({"settings": dict(c), "rot_mean_deg": r.get("mean"), "rot_median_deg": r.get("median"),
+                     "pose_success_pct": s.get("pose_success_pct")})
+    ok = [r for r in rows if r["rot_mean_deg"] is not None and np.isfinite(r["rot_mean_deg"])]
+    best = min(ok, key=lambda r: r["rot_mean_deg"]) if ok else rows[0]
+    return {"chosen": best["settings"], "candidates": _jsonable(rows)}
 
 
 def _jsonable(o):

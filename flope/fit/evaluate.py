@@ -27,9 +27,13 @@ def _num(x, nd: int = 3):
     return round(float(x), nd) if isinstance(x, (int, float)) and math.isfinite(float(x)) else None
 
 
-def work_folder(run) -> ModelFolder:
-    """The fit's networks as a model folder, in place under ``OUT/work/``."""
+def work_folder(run, estimator: dict | None = None) -> ModelFolder:
+    """The fit's networks as a model folder, in place under ``OUT/work/``, with the estimator
+    settings chosen on the validation render (``estimator``; default: the eval stage's choice)."""
     w = run.state.work
+    if estimator is None:
+        rec = run.state.record("eval") or {}
+        estimator = ((rec.get("result") or {}).get("estimator") or {}).get("chosen") or {}
     keep = kept_second_stages(run)
     return ModelFolder(root=w, detector=NetworkFiles(tuned_detector(run)),
                        verifier=NetworkFiles(w / "verifier" / "verifier.pt", onnx=w / "verifier" / "verifier.onnx")
@@ -37,7 +41,22 @@ def work_folder(run) -> ModelFolder:
                        mask_net=NetworkFiles(w / "masknet" / "masknet.pt", onnx=w / "masknet" / "masknet.onnx")
                        if keep["mask_net"] else None,
                        posenet=(NetworkFiles(w / "posenet" / "posenet.pt", onnx=w / "posenet" / "posenet.onnx",
-                                             config=w / "posenet" / "posenet.json"),), name="fit")
+                                             config=w / "posenet" / "posenet.json"),), name="fit",
+                       estimator=dict(estimator))
+
+
+def choose_settings(run) -> dict:
+    """The estimator settings of the plant (orientation, cup rule): the ones with the lowest mean
+    rotation error of the fit's PoseNet on the validation render (exact detections)."""
+    from ..dataset import BopDataset
+    from ..estimator.evaluate import EvalConfig, choose_estimator_settings
+    from ..pose.infer import load_orienter
+
+    ds = BopDataset(set_folder(run.state.work, "val"))
+    n = len(ds) if run.config.eval.max_views is None else min(len(ds), run.config.eval.max_views)
+    views = [ds[i] for i in range(n)]
+    orienter = load_orienter(run.state.work / "posenet" / "posenet.pt", backend="auto", threads=run.threads)
+    return choose_estimator_settings(views, orienter, EvalConfig())
 
 
 def table1_figures(report: dict) -> dict:
@@ -69,8 +88,12 @@ def _row_text(fig: dict) -> str:
 
 def run_eval(run, planned_s: float):
     out = fresh_dir(run.state.work / "eval")
+    settings = choose_settings(run)
+    run.progress.log("estimator settings on the validation render: " + "; ".join(
+        f"{c['settings']} rotation {c['rot_mean_deg']:.1f}° mean" for c in settings["candidates"]
+        if c["rot_mean_deg"] is not None) + f" -> {settings['chosen']}")
     sets = ["test"] + (["test_scene"] if run.test_scene is not None else [])
-    runs = [("fit", work_folder(run))] + ([("without_fit", ModelFolder.default())] if run.config.eval.compare_default else [])
+    runs = [("fit", work_folder(run, settings["chosen"]))] + ([("without_fit", ModelFolder.default())] if run.config.eval.compare_default else [])
     tick = run.progress.task("Table I (" + ", ".join(f"{m} on {s}" for s in sets for m, _ in runs) + ")",
                              len(sets) * len(runs))
     result, files, lines = {}, [], []
@@ -85,7 +108,7 @@ def run_eval(run, planned_s: float):
         result[s] = entry
         lines.append(f"{s}: {_row_text(entry['fit'])}" +
                      (f"; without fit {_row_text(entry['without_fit']).split(': ', 1)[1]}" if "without_fit" in entry else ""))
-    return files, {"sets": result}, "\n".join(lines)
+    return files, {"sets": result, "estimator": settings}, "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- the folder
@@ -103,6 +126,8 @@ def _metrics(run) -> dict:
                                                                                  "val_crops")}}}
     for s, entry in rec("eval")["result"]["sets"].items():
         m[f"table1_{s}"] = {k: v for k, v in entry.items() if k != "dataset"}
+    if rec("eval")["result"].get("estimator"):
+        m["validation"]["estimator_settings"] = rec("eval")["result"]["estimator"]["candidates"]
     return m
 
 
@@ -134,6 +159,7 @@ def run_write(run, planned_s: float) -> tuple[list[Path], dict, str]:
     path = write_models_json(out, detector=out / "detector.pt", posenet=[out / "posenet.pt"],
                              verifier=out / "verifier.pt" if keep["verifier"] else None,
                              mask_net=out / "masknet.pt" if keep["mask_net"] else None, name=run.scene.name,
-                             command=run.command, trained_on=_trained_on(run), metrics=_metrics(run))
+                             command=run.command, trained_on=_trained_on(run), metrics=_metrics(run),
+                             estimator=(run.state.record("eval")["result"].get("estimator") or {}).get("chosen"))
     folder = read_model_folder(out)
     return files + [path], {"models_json": str(path), "summary": folder.summary()}, f"{MODELS_JSON}: {len(files)} files"

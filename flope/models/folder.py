@@ -18,7 +18,14 @@ One folder is one plant's models, passed around whole (``--models DIR``,
      "posenet": [{"file": "posenet.pt", "sha256": "<hex>", "config": "posenet.json",
                   "config_sha256": "<hex>", "onnx": "posenet.onnx", "onnx_sha256": "<hex>",
                   "crop_px": 128}, ...],                               # one or more (an ensemble)
+     "estimator": {"orientation": "depth+net", "cup_sign": false},    # optional
      "metrics": {...}}                          # JSON: validation and Table I figures
+
+``estimator`` holds the estimator settings that suit this plant's flowers, chosen on its
+validation render by ``flope fit``: ``orientation`` ("depth+net": the petal plane's normal from
+the depth image, its side from PoseNet; "net": PoseNet alone) and ``cup_sign`` (whether a cupped
+flower's depth decides its side, right for the bramble's bowl, wrong for a flat flower with a
+domed centre). Absent keys keep :class:`~flope.estimator.estimator.EstimatorConfig`'s defaults.
 
 Files are plain names inside the folder (no sub-paths); each one's SHA-256 is checked on load, so
 a folder whose weights changed after it was written is refused. Thresholds are copies of what
@@ -46,7 +53,9 @@ MODELS_JSON = "models.json"
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 _MAX_FILE_BYTES = 512 * 1024 * 1024
-_TOP_KEYS = {"format", "name", "command", "trained_on", "detector", "verifier", "mask_net", "posenet", "metrics"}
+_TOP_KEYS = {"format", "name", "command", "trained_on", "detector", "verifier", "mask_net", "posenet", "metrics",
+             "estimator"}
+ORIENTATIONS = ("depth+net", "net")
 _NET_KEYS = {
     "detector": {"file", "sha256", "onnx", "onnx_sha256", "imgsz", "conf", "iou"},
     "verifier": {"file", "sha256", "onnx", "onnx_sha256", "config", "config_sha256", "threshold", "candidate_conf"},
@@ -90,6 +99,12 @@ class ModelFolder:
     command: str = ""
     trained_on: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
+    estimator: dict = field(default_factory=dict)
+
+    def estimator_config(self, base=None):
+        """``base`` (an :class:`~flope.estimator.estimator.EstimatorConfig`; default its defaults)
+        with this folder's ``estimator`` settings (module doc) applied."""
+        return estimator_config(self.estimator, base)
 
     @classmethod
     def load(cls, root: str | Path, check_hashes: bool = True) -> "ModelFolder":
@@ -225,8 +240,41 @@ def read_model_folder(root: str | Path, check_hashes: bool = True) -> ModelFolde
     for i, p in enumerate(posenet):
         if p.config is None:
             raise FormatError(path, f"posenet[{i}].config", "missing (the PoseNet's .json sidecar)")
+    settings = _estimator_settings(path, obj.get("estimator", {}))
     return ModelFolder(root, detector, second["verifier"], second["mask_net"], posenet, obj.get("name", ""),
-                       obj.get("command", ""), obj.get("trained_on", {}), obj.get("metrics", {}))
+                       obj.get("command", ""), obj.get("trained_on", {}), obj.get("metrics", {}), settings)
+
+
+def _estimator_settings(path: Path, obj) -> dict:
+    """The ``estimator`` field, checked key by key (module doc)."""
+    if obj is None:
+        return {}
+    if not isinstance(obj, dict):
+        raise FormatError(path, "estimator", "must be an object")
+    unknown = set(obj) - {"orientation", "cup_sign"}
+    if unknown:
+        raise FormatError(path, f"estimator.{sorted(unknown)[0]}", "unknown field")
+    if "orientation" in obj and obj["orientation"] not in ORIENTATIONS:
+        raise FormatError(path, "estimator.orientation", f"must be one of {', '.join(ORIENTATIONS)}")
+    if "cup_sign" in obj and not isinstance(obj["cup_sign"], bool):
+        raise FormatError(path, "estimator.cup_sign", "must be true or false")
+    return dict(obj)
+
+
+def estimator_config(settings: dict, base=None):
+    """An EstimatorConfig: ``base`` (default: the defaults) with ``settings`` (a folder's
+    ``estimator`` field) applied: ``cup_sign`` false turns the cup rule off."""
+    from dataclasses import replace
+
+    from ..estimator.estimator import EstimatorConfig
+
+    cfg = base if base is not None else EstimatorConfig()
+    kw = {}
+    if "orientation" in settings:
+        kw["orientation"] = settings["orientation"]
+    if "cup_sign" in settings:
+        kw["cup_min_m"] = EstimatorConfig().cup_min_m if settings["cup_sign"] else math.inf
+    return replace(cfg, **kw) if kw else cfg
 
 
 # ----------------------------------------------------------------------------- writing
@@ -244,7 +292,8 @@ def _entry(root: Path, path: Path, **extra_files) -> dict:
 
 def write_models_json(root: str | Path, *, detector: Path, posenet: Sequence[Path], verifier: Optional[Path] = None,
                       mask_net: Optional[Path] = None, name: str = "", command: str = "",
-                      trained_on: Optional[dict] = None, metrics: Optional[dict] = None) -> Path:
+                      trained_on: Optional[dict] = None, metrics: Optional[dict] = None,
+                      estimator: Optional[dict] = None) -> Path:
     """Write ``root/models.json`` for networks already in ``root`` (hashes computed here, the
     thresholds copied from the checkpoints), atomically; returns its path. The result reads back
     with :func:`read_model_folder`."""
@@ -283,6 +332,8 @@ def write_models_json(root: str | Path, *, detector: Path, posenet: Sequence[Pat
     obj["posenet"] = pns
     obj["metrics"] = metrics or {}
     _json_only(root / MODELS_JSON, "metrics", obj["metrics"])
+    if estimator:
+        obj["estimator"] = _estimator_settings(root / MODELS_JSON, estimator)
     _json_only(root / MODELS_JSON, "trained_on", obj["trained_on"])
     out = root / MODELS_JSON
     with atomic_path(out, suffix=".json") as tmp:

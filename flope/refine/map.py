@@ -484,23 +484,32 @@ class FlowerMap:
 
     def _merge_duplicates(self) -> None:
         conf = [t for t in self.active()]
-        for i, a in enumerate(conf):
-            for b in conf[i + 1:]:
-                if a.status == DROPPED or b.status == DROPPED:
-                    continue
-                d = float(np.linalg.norm(a.pos.x - b.pos.x))
-                if a.pollinated or b.pollinated:
-                    keep, drop = (a, b) if a.pollinated else (b, a)
-                    moved = keep.consecutive_misses >= self.config.displaced_after_misses and not drop.pollinated
-                    if d < self.config.pollinated_merge_dist_m or (moved and d < self.config.displaced_merge_dist_m):
-                        if moved and drop.last_t >= keep.last_t:
-                            keep.pos, keep.rot, keep.rot_depth = drop.pos, drop.rot, drop.rot_depth   # where it is seen now
-                            keep.clean, keep.clean_t = drop.clean, drop.clean_t
-                            keep.consecutive_misses = 0
-                            keep.last_t = drop.last_t
-                        self._absorb(keep, drop)
-                elif d < self.config.merge_dist_m:   # centres of two flowers are >= 2 cm apart: one flower
-                    self._absorb(*((a, b) if a.hits >= b.hits else (b, a)))
+        if len(conf) < 2:
+            return
+        cfg = self.config
+        # only pairs that could merge are visited (in the same order): a pair further apart than
+        # twice the largest merge distance stays apart even after a track takes over another's
+        # position (which moves it by at most displaced_merge_dist_m)
+        reach = 2.0 * max(cfg.merge_dist_m, cfg.pollinated_merge_dist_m, cfg.displaced_merge_dist_m)
+        X = np.array([t.pos.x for t in conf])
+        near = np.sum((X[:, None, :] - X[None, :, :]) ** 2, axis=2) <= reach ** 2
+        for i, j in zip(*np.nonzero(np.triu(near, 1))):
+            a, b = conf[i], conf[j]
+            if a.status == DROPPED or b.status == DROPPED:
+                continue
+            d = float(np.linalg.norm(a.pos.x - b.pos.x))
+            if a.pollinated or b.pollinated:
+                keep, drop = (a, b) if a.pollinated else (b, a)
+                moved = keep.consecutive_misses >= self.config.displaced_after_misses and not drop.pollinated
+                if d < self.config.pollinated_merge_dist_m or (moved and d < self.config.displaced_merge_dist_m):
+                    if moved and drop.last_t >= keep.last_t:
+                        keep.pos, keep.rot, keep.rot_depth = drop.pos, drop.rot, drop.rot_depth   # where it is seen now
+                        keep.clean, keep.clean_t = drop.clean, drop.clean_t
+                        keep.consecutive_misses = 0
+                        keep.last_t = drop.last_t
+                    self._absorb(keep, drop)
+            elif d < self.config.merge_dist_m:   # centres of two flowers are >= 2 cm apart: one flower
+                self._absorb(*((a, b) if a.hits >= b.hits else (b, a)))
 
     @staticmethod
     def _absorb(keep: FlowerTrack, drop: FlowerTrack) -> None:
