@@ -171,3 +171,29 @@ def test_extra_datasets_all_train_and_caches_are_per_dataset(toy_dataset, tmp_pa
     names = sorted(p.name for p in (tmp_path / "cache").glob("*.npz"))
     assert len(names) == 2 and {n.split("_s96")[0] for n in names} == {other.name, toy_dataset.name}
     assert rep["extra_datasets"] == [str(other)]
+
+
+def test_epochs_are_sized_to_the_minutes_given():
+    import time
+
+    import torch
+
+    from flope.pose.model import PoseNet, PoseNetConfig
+    from flope.pose.train import TrainConfig, epochs_for_minutes
+
+    mc = PoseNetConfig(representation="svd9", width=8, crop_size=48, hidden=32)
+    model = PoseNet(mc)
+    g = torch.Generator().manual_seed(0)
+    batches = [(torch.rand(8, 3, 48, 48, generator=g), torch.eye(3).repeat(8, 1, 1), torch.zeros(8, 2)) for _ in range(10)]
+    t0 = time.perf_counter()
+    for x, _, _ in batches[:4]:
+        model(x).sum().backward()
+    model.zero_grad(set_to_none=True)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    per_epoch = (time.perf_counter() - t0) / 4 * len(batches)
+    few = epochs_for_minutes(model, batches, [], TrainConfig(model=mc, epochs=500, max_minutes=1e-6), "cpu")
+    many = epochs_for_minutes(model, batches, [], TrainConfig(model=mc, epochs=500, max_minutes=1e4), "cpu")
+    mid = epochs_for_minutes(model, batches, [], TrainConfig(model=mc, epochs=10**6, max_minutes=20 * per_epoch / 60), "cpu")
+    assert few == 1 and many == 500
+    assert 5 <= mid <= 80, (mid, per_epoch)           # about 20 epochs (timings on shared cores vary)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())   # the probe trains nothing

@@ -94,7 +94,7 @@ class MaskNetFitConfig:
 
 @dataclass
 class PoseNetFitConfig:
-    epochs: int = 30                 # most epochs (the budget may stop it sooner; the best epoch is kept)
+    epochs: int = 400                # most epochs: the number is sized to the stage's budget (the best epoch is kept)
     lr: float = 0.001                # peak learning rate (one-cycle), lower than from scratch
     batch: int = 64                  # crops per batch
     masks: str = "both"              # crop masks: exact, detector (the new student's) or both

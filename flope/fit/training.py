@@ -184,7 +184,7 @@ def run_posenet(run, planned_s: float):
     tc = TrainConfig(model=model_cfg, aug=AugmentConfig(mask_jitter_px=p.mask_jitter_px, mask_warp_prob=p.mask_warp_prob,
                                                         mask_warp_px=p.mask_warp_px),
                      epochs=p.epochs, batch_size=p.batch, lr=p.lr, seed=run.config.seed, threads=run.threads,
-                     max_minutes=minutes, pretrained_path=str(start), mask_source=p.masks,
+                     max_minutes=minutes, epochs_to_fit_minutes=True, pretrained_path=str(start), mask_source=p.masks,
                      detector_weights=str(tuned_detector(run)))
     run.progress.timed("train PoseNet", planned_s)
     t0 = time.perf_counter()

@@ -50,6 +50,10 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1  # torch CPU threads; >1 is catastrophically slow on oversubscribed cores (OpenMP spin)
     max_minutes: float | None = None
+    # with max_minutes: the number of epochs is chosen so the one-cycle schedule spans
+    # max_minutes (the time per epoch measured on the first batches), at most ``epochs``: the
+    # learning rate then anneals within the budget instead of being cut off mid-cycle
+    epochs_to_fit_minutes: bool = False
     pretrained_path: str | None = None    # start from: a flope PoseNet (.pt + .json) or ImageNet ResNet-18 (width 64)
     # which masks the crops are cut with: "exact" (the renderer's labels), "detector" (the
     # student detector's own boxes and masks of the flowers it finds: what PoseNet gets behind
@@ -135,6 +139,34 @@ def evaluate_bank(model: PoseNet, bank: CropBank, device=None, batch_size: int =
             "center_mean_crop_px": float(c.mean()) if len(c) else None}
 
 
+def epochs_for_minutes(model, loader, val_bank, cfg: TrainConfig, dev, probe_batches: int = 4) -> int:
+    """How many epochs fit in ``cfg.max_minutes``: a few training batches (forward and backward,
+    no optimiser step, gradients cleared: the model is unchanged) and one validation pass are
+    timed, and scaled by the batches per epoch; between 1 and ``cfg.epochs``. The model's state
+    (weights and normalisation statistics) is as before."""
+    import torch
+
+    saved = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    n = min(probe_batches, len(loader))
+    t0 = time.perf_counter()
+    model.train()
+    for k, (x, R_t, off_t) in enumerate(loader):
+        if k >= n:
+            break
+        R_p, off_p = decode_output(model(x.to(dev)), cfg.model.representation)
+        loss = symmetric_chordal_loss(R_p, R_t.to(dev)).mean() + cfg.center_weight * \
+            torch.nn.functional.smooth_l1_loss(off_p, off_t.to(dev), beta=0.05)
+        loss.backward()
+        model.zero_grad(set_to_none=True)
+    per_batch = (time.perf_counter() - t0) / max(n, 1)
+    t1 = time.perf_counter()
+    if len(val_bank):
+        evaluate_bank(model, val_bank, dev)
+    per_epoch = per_batch * len(loader) + (time.perf_counter() - t1)
+    model.load_state_dict(saved)
+    return int(np.clip(math.floor(cfg.max_minutes * 60.0 / max(per_epoch, 1e-6)), 1, cfg.epochs))
+
+
 def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig(), val_dataset=None,
                   cache_dir: str | Path | None = None, device: str | None = None, command: str | None = None,
                   log: Callable[[str], None] | None = print, extra_datasets=()) -> dict:
@@ -175,13 +207,17 @@ def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig()
     ds = CropTrainSet(train_bank, cfg.model.crop_size, cfg.model.crop_margin, cfg.aug, cfg.seed)
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.batch_size, shuffle=True, num_workers=0, drop_last=len(ds) > cfg.batch_size)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps = max(1, cfg.epochs * len(loader))
+    n_epochs = cfg.epochs
+    if cfg.epochs_to_fit_minutes and cfg.max_minutes:
+        n_epochs = epochs_for_minutes(model, loader, val_bank, cfg, dev)
+        log(f"epochs sized to {cfg.max_minutes:.1f} min: {n_epochs} (at most {cfg.epochs})")
+    steps = max(1, n_epochs * len(loader))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps, pct_start=0.1)
     history = []
     t0 = time.perf_counter()
     best = (math.inf, None)
     stopped_early = False
-    for ep in range(cfg.epochs):
+    for ep in range(n_epochs):
         ds.epoch = ep
         model.train()
         tl, tn = 0.0, 0
@@ -204,7 +240,7 @@ def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig()
         score = vm.get("rot_mean_deg") if vm else rec["train_loss"]
         if score is not None and score < best[0]:
             best = (score, {k: v.detach().cpu().clone() for k, v in model.state_dict().items()})
-        if cfg.max_minutes and (time.perf_counter() - t0) / 60 > cfg.max_minutes and ep + 1 < cfg.epochs:
+        if cfg.max_minutes and (time.perf_counter() - t0) / 60 > cfg.max_minutes and ep + 1 < n_epochs:
             log(f"stopping after {ep + 1} epochs: max_minutes={cfg.max_minutes}")
             stopped_early = True
             break
@@ -220,6 +256,7 @@ def train_posenet(dataset, out_dir: str | Path, cfg: TrainConfig = TrainConfig()
         "val_dataset": str(_dataset_root(val_dataset)) if val_dataset is not None else None,
         "n_train_crops": int(len(train_bank)), "n_val_crops": int(len(val_bank)), "parameters": count_parameters(model),
         "val": final, "history": history, "train_seconds": time.perf_counter() - t0, "stopped_early": stopped_early,
+        "epochs_planned": n_epochs,
         "command": command or " ".join(sys.argv), "torch": torch.__version__,
     }
     try:
