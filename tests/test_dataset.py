@@ -161,9 +161,10 @@ def test_contact_sheet(toy_scene_dir, tmp_path):
 
 
 def test_unoccluded_counts_match_flowers_rendered_alone(toy_scene_dir, tmp_path):
-    from flope.dataset import bop
+    """px_count_all is each flower's pixel count in a full-frame render of its Gaussians alone:
+    the counts taken from the view's own pass equal those renders exactly."""
     from flope.dataset.render_job import ViewRenderer
-    from flope.render import rasterize
+    from flope.render import count_alone_by_rendering, rasterize
     from flope.scene import load_scene
     from flope.views import sample_view_poses
 
@@ -172,12 +173,12 @@ def test_unoccluded_counts_match_flowers_rendered_alone(toy_scene_dir, tmp_path)
     vr = ViewRenderer(scene, cfg, tmp_path)
     checked = 0
     for T in sample_view_poses(scene, 6, seed=11, config=cfg.sampler):
-        out = rasterize(vr.prepared, vr.cam, T)
-        listed = bop.view_ground_truth(scene.flowers, T, vr.cam.K, 320, 240, out.flower_id, {})
-        fast = vr.unoccluded_counts(listed, T)
-        for g in listed:
-            alone = vr.px_count_all(g["flower_id"], g["bbox_obj"], T)
-            assert abs(fast[g["flower_id"]] - alone) <= max(3, 0.02 * alone), (g["flower_id"], fast, alone)
+        out = rasterize(vr.prepared, vr.cam, T, count_alone=True)
+        alone = count_alone_by_rendering(vr.prepared, vr.cam, T, backend="numba")
+        assert out.px_count_alone == alone
+        v = vr.render(0, T)
+        for g in v.gts:
+            assert g["px_count_all"] == max(alone.get(g["flower_id"], 0), g["px_count_visib"])
             checked += 1
     assert checked >= 6
 
@@ -192,3 +193,31 @@ def test_flower_ids_that_do_not_fit_the_id_image_are_refused(tmp_path):
     save_scene(tmp_path / "scene", Scene(g, [fl], {}))
     with pytest.raises(FormatError, match=r"(gaussians\.ply: flower_id|flowers\.json: id): .*65535"):
         render_dataset(tmp_path / "scene", tmp_path / "ds", small_cfg())
+
+
+def test_views_written_on_the_writer_thread_match_the_synchronous_path(toy_scene_dir, tmp_path):
+    """render_views (files written on a thread while the next view renders) writes the same
+    files, byte for byte, and the same labels as rendering and writing each view in turn; an
+    error on the writer thread reaches the caller."""
+    from flope.dataset.render_job import ViewRenderer, render_views
+    from flope.scene import load_scene
+    from flope.views import sample_view_poses
+
+    scene = load_scene(toy_scene_dir)
+    cfg = small_cfg(width=160, height=120)
+    poses = sample_view_poses(scene, 4, seed=3, config=cfg.sampler)
+    a, b = tmp_path / "a", tmp_path / "b"
+    seen = []
+    parts_a = render_views(ViewRenderer(scene, cfg, a), list(enumerate(poses)), on_done=lambda d: seen.append(d["im_id"]))
+    vr_b = ViewRenderer(scene, cfg, b)
+    parts_b = {i: vr_b.render_view(i, T) for i, T in enumerate(poses)}
+    assert sorted(seen) == [0, 1, 2, 3]
+    for i in range(4):
+        assert parts_a[i]["gts"] == parts_b[i]["gts"] and parts_a[i]["files"] == parts_b[i]["files"]
+        for rel, (size, _) in parts_a[i]["files"].items():
+            assert (a / rel).read_bytes() == (b / rel).read_bytes() and (a / rel).stat().st_size == size
+    bad = tmp_path / "bad"
+    (bad / "synth" / "000000").mkdir(parents=True)
+    (bad / "synth" / "000000" / "rgb").write_text("not a folder")
+    with pytest.raises(OSError):
+        render_views(ViewRenderer(scene, cfg, bad), list(enumerate(poses)))

@@ -239,3 +239,32 @@ def test_crop_camera_renders_the_same_pixels_as_the_full_image(backend):
     np.testing.assert_allclose(b.rgb, a.rgb[y0:y0 + h, x0:x0 + w], atol=1e-5)
     np.testing.assert_array_equal(b.flower_id, a.flower_id[y0:y0 + h, x0:x0 + w])
     np.testing.assert_allclose(b.depth, a.depth[y0:y0 + h, x0:x0 + w], atol=1e-6)
+
+
+@pytest.mark.parametrize("tile_size", [16, 8])
+def test_count_alone_equals_each_flower_rendered_alone(tile_size):
+    """count_alone: each flower's pixel count when rendered by itself, taken from the one pass
+    of the whole scene. Two flowers overlap (one half hides the other) behind a leaf that
+    covers part of both: rendered together, the front flower would steal pixels of the back one
+    and the leaf would hide both, so only a per-flower alone composite gives these counts."""
+    from conftest import disc_flower_cloud
+    from flope.render import count_alone_by_rendering
+
+    rng = np.random.default_rng(5)
+    back = disc_flower_cloud([0.0, 0.0, 0.5], [0, 0, -1], 0.03, n=600, rng=rng, fid=3)
+    front = disc_flower_cloud([0.02, 0.0, 0.45], [0, 0, -1], 0.03, n=600, rng=rng, fid=7)
+    leaf = disc_flower_cloud([-0.03, 0.01, 0.4], [0, 0, -1], 0.03, n=800, rng=rng, fid=-1, rgb=(0.2, 0.5, 0.1))
+    cloud = GaussianCloud.concat([back, front, leaf])
+    cam = PinholeCamera(150, 110, 180.0, 180.0, 74.3, 55.1)
+    out = rasterize(cloud, cam, IDENTITY, backend="numba", tile_size=tile_size, count_alone=True)
+    alone = count_alone_by_rendering(prepare_gaussians(cloud), cam, IDENTITY, backend="numba", tile_size=tile_size)
+    assert out.px_count_alone == alone
+    assert set(alone) == {3, 7}
+    for fid in (3, 7):  # occluded in the scene: fewer pixels visible than alone
+        assert (out.flower_id == fid).sum() < alone[fid]
+    # rendering both flowers together (no leaf) gives the back one fewer pixels than alone
+    both = rasterize(GaussianCloud.concat([back, front]), cam, IDENTITY, backend="numba", tile_size=tile_size)
+    assert (both.flower_id == 3).sum() < alone[3]
+    # the reference backend agrees on the definition (its own float rounding: within a few px)
+    ref = rasterize(cloud, cam, IDENTITY, backend="reference", count_alone=True).px_count_alone
+    assert set(ref) == {3, 7} and all(abs(ref[f] - alone[f]) <= max(3, 0.01 * alone[f]) for f in ref)

@@ -167,23 +167,67 @@ def view_ground_truth(flowers, world_from_camera: np.ndarray, K: np.ndarray, wid
 MAX_FLOWER_ID = 65534
 
 
-def write_view_files(root: Path, im_id: int, rgb_u8: np.ndarray, depth_measured_m: np.ndarray,
-                     flower_id_map: np.ndarray, gts: list[dict], depth_scale_mm: float) -> list[Path]:
-    """Write one view's images (atomically, each file); returns their paths."""
+def _png_params(compression: int = 1, rle: bool = False, bilevel: bool = False) -> list[int]:
+    params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
+    if bilevel:
+        params += [cv2.IMWRITE_PNG_BILEVEL, 1]
+    if rle:
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    return params
+
+
+def _encode(ext: str, img: np.ndarray, params: list[int], path: Path) -> bytes:
+    ok, buf = cv2.imencode(ext, img, params)
+    if not ok:
+        raise OSError(f"{path}: could not encode {ext[1:].upper()}")
+    return buf.tobytes()
+
+
+def encode_view_files(root: Path, im_id: int, rgb_u8: np.ndarray, depth_measured_m: np.ndarray,
+                      flower_id_map: np.ndarray, gts: list[dict], depth_scale_mm: float) -> list[tuple[Path, bytes]]:
+    """One view's image files, encoded in memory: ``[(path, file bytes)]`` (the bytes
+    :func:`write_rgb_jpg` / :func:`write_png` would write)."""
     if flower_id_map.size and int(flower_id_map.max()) > MAX_FLOWER_ID:
         raise FlopeError(f"flower id {int(flower_id_map.max())} does not fit the uint16 id image "
                          f"(ids 0..{MAX_FLOWER_ID})")
     sd = scene_dir(root)
     paths = [sd / "rgb" / f"{im_id:06d}.jpg", sd / "depth" / f"{im_id:06d}.png", sd / "flower_id" / f"{im_id:06d}.png"]
-    write_rgb_jpg(paths[0], rgb_u8)
-    write_png(paths[1], depth_to_uint16(depth_measured_m, depth_scale_mm))
+    out = [(paths[0], _encode(".jpg", cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95], paths[0])),
+           (paths[1], _encode(".png", depth_to_uint16(depth_measured_m, depth_scale_mm), _png_params(), paths[1]))]
     ids_u16 = np.where(flower_id_map >= 0, flower_id_map + 1, 0).astype(np.uint16)
-    write_png(paths[2], ids_u16, rle=True)
+    out.append((paths[2], _encode(".png", ids_u16, _png_params(rle=True), paths[2])))
+    mask = np.zeros(flower_id_map.shape, np.uint8)
     for gt_idx, g in enumerate(gts):
-        m = (flower_id_map == g["flower_id"]).astype(np.uint8) * 255
-        paths.append(sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png")
-        write_png(paths[-1], m, bilevel=True)
-    return paths
+        x, y, w, h = g["bbox_visib"]  # the flower's pixels lie in its visible box ...
+        crop = flower_id_map[max(y, 0):y + h, max(x, 0):x + w] == g["flower_id"] if w > 0 else None
+        if crop is not None and crop.sum() == g["px_count_visib"]:
+            mask[max(y, 0):y + h, max(x, 0):x + w] = crop.view(np.uint8) * np.uint8(255)
+            m = mask
+        else:  # ... unless the record says otherwise: the whole image then
+            m = (flower_id_map == g["flower_id"]).astype(np.uint8) * 255
+        path = sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png"
+        out.append((path, _encode(".png", m, _png_params(bilevel=True), path)))
+        if w > 0:
+            mask[max(y, 0):y + h, max(x, 0):x + w] = 0
+    return out
+
+
+def write_view_files(root: Path, im_id: int, rgb_u8: np.ndarray, depth_measured_m: np.ndarray,
+                     flower_id_map: np.ndarray, gts: list[dict], depth_scale_mm: float) -> list[Path]:
+    """Write one view's images (atomically, each file); returns their paths."""
+    from ..io_utils import write_bytes_atomic
+
+    files = encode_view_files(root, im_id, rgb_u8, depth_measured_m, flower_id_map, gts, depth_scale_mm)
+    for path, data in files:
+        write_bytes_atomic(path, data)
+    return [p for p, _ in files]
+
+
+def byte_records(root: Path, files: list[tuple[Path, bytes]]) -> dict[str, list]:
+    """:func:`file_records` of files from their bytes in memory (no read back)."""
+    import hashlib
+
+    return {Path(p).relative_to(root).as_posix(): [len(d), hashlib.sha256(d).hexdigest()] for p, d in files}
 
 
 def file_records(root: Path, paths: list[Path]) -> dict[str, list]:

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import FlopeError, FormatError, OutputExistsError
 from ..geometry.camera import REF_HEIGHT_PX, REF_WIDTH_PX, PinholeCamera, d405_color_camera
-from ..io_utils import read_json, write_json_atomic
+from ..io_utils import read_json, write_bytes_atomic, write_json_atomic
 from ..scene.scene import FLOWERS_FILE, GAUSSIANS_FILE, Scene, load_scene
 from ..views.depth_sensor import DepthSensorConfig, simulate_depth
 from ..views.sampling import ViewSamplerConfig, sample_view_poses
@@ -36,6 +36,7 @@ from .appearance import AppearanceConfig, AppearanceConfigError, apply_appearanc
 MAX_VIEWS = 999_999        # BOP image ids are six digits
 MAX_SIDE_PX = 16384        # largest image width or height
 MAX_WORKERS = 256
+IO_THREADS = 4             # threads writing one view's files at once
 
 
 class RenderConfigError(FlopeError, ValueError):
@@ -148,8 +149,31 @@ _COMPARE_MISSING = {"appearance": AppearanceConfig().to_json()}
 
 
 # ----------------------------------------------------------------------------- per-view work
+@dataclass
+class RenderedView:
+    """One view rendered and labelled (the render thread's work), its files not yet written."""
+
+    im_id: int
+    world_from_camera: np.ndarray
+    out: object            # flope.render.RenderOutput
+    gts: list[dict]
+    t_start: float         # perf_counter at the start of the view
+    t_render_s: float      # rasterize, flower_id map and unoccluded counts
+    t_labels_s: float      # ground-truth records
+
+
 class ViewRenderer:
-    """Renders and writes single views of one scene (one per process)."""
+    """Renders and writes single views of one scene (one per process).
+
+    A view is two steps: :meth:`render` (rasterize once, with each flower's unoccluded pixel
+    count from the same pass, and the labels) and :meth:`write` (RGB appearance, the depth
+    sensor model, image files, then the part file, each atomically). :meth:`render_view` runs
+    both; :class:`ViewWriter` runs :meth:`write` on a thread of its own so that the next view
+    renders while the last one's files are encoded and written.
+
+    ``px_count_all`` of a flower is the number of pixels that would show that flower if its
+    Gaussians were rendered alone over the whole image (nothing else of the scene, no other
+    flower): ``RenderOutput.px_count_alone`` (:func:`flope.render.rasterize`, ``count_alone``)."""
 
     def __init__(self, scene: Scene, cfg: RenderConfig, root: Path):
         from ..render import prepare_gaussians, warmup
@@ -159,83 +183,114 @@ class ViewRenderer:
         self.scene, self.cfg, self.root = scene, cfg, root
         self.cam = cfg.camera()
         self.prepared = prepare_gaussians(scene.gaussians)
-        ids = scene.gaussians.flower_id
-        self.flowers_only = prepare_gaussians(scene.gaussians.subset(ids >= 0)) if ids is not None and (ids >= 0).any() else None
-        self._flower_prepared: dict[int, object] = {}
         self.sensor = cfg.sensor.scaled_to(cfg.width)
+        self._io_pool = None
 
-    def _flower_alone(self, fid: int):
-        if fid not in self._flower_prepared:
-            from ..render import prepare_gaussians
+    def _io(self):
+        from concurrent.futures import ThreadPoolExecutor
 
-            ids = self.scene.gaussians.flower_id
-            self._flower_prepared[fid] = prepare_gaussians(self.scene.gaussians.subset(ids == fid))
-        return self._flower_prepared[fid]
+        if self._io_pool is None:
+            self._io_pool = ThreadPoolExecutor(IO_THREADS, thread_name_prefix="flope-file-io")
+        return self._io_pool
 
-    def px_count_all(self, fid: int, bbox_xywh: list[int], world_from_camera: np.ndarray) -> int:
-        """Pixels of flower ``fid`` rendered alone (unoccluded), on a crop around its disc."""
-        from ..render import rasterize
-
-        x, y, w, h = bbox_xywh
-        if w <= 0 or h <= 0:
-            return 0
-        m = int(4 + 0.3 * max(w, h))  # the Gaussians at the petal tips reach past the disc
-        x0, y0 = max(0, x - m), max(0, y - m)
-        x1, y1 = min(self.cam.width, x + w + m), min(self.cam.height, y + h + m)
-        crop = PinholeCamera(x1 - x0, y1 - y0, self.cam.fx, self.cam.fy, self.cam.cx - x0, self.cam.cy - y0)
-        out = rasterize(self._flower_alone(fid), crop, world_from_camera)
-        return int((out.flower_id == fid).sum())
-
-    def unoccluded_counts(self, listed: list[dict], world_from_camera: np.ndarray) -> dict[int, int]:
-        """Pixel count of each listed flower when nothing occludes it (BOP ``px_count_all``).
-
-        One render of all flowers' Gaussians without the rest of the plant gives it exactly for
-        a flower whose disc box no other listed flower's overlaps (another flower, in front or
-        behind, changes where the accumulated opacity crosses 0.5 at the edges); the others
-        (flowers in clusters) are rendered alone on a crop around their disc."""
-        from ..render import rasterize
-
-        if not listed or self.flowers_only is None:
-            return {}
-        only = rasterize(self.flowers_only, self.cam, world_from_camera).flower_id
-        fids, n = np.unique(only[only >= 0], return_counts=True)
-        by_id = dict(zip(fids.tolist(), n.tolist()))
-        counts = {}
-        for g in listed:
-            x, y, w, h = g["bbox_obj"]
-            shadowed = any(o is not g and o["bbox_obj"][2] > 0
-                           and o["bbox_obj"][0] < x + w and x < o["bbox_obj"][0] + o["bbox_obj"][2]
-                           and o["bbox_obj"][1] < y + h and y < o["bbox_obj"][1] + o["bbox_obj"][3] for o in listed)
-            fid = g["flower_id"]
-            counts[fid] = self.px_count_all(fid, g["bbox_obj"], world_from_camera) if shadowed else int(by_id.get(fid, 0))
-        return counts
-
-    def render_view(self, im_id: int, world_from_camera: np.ndarray) -> dict:
+    def render(self, im_id: int, world_from_camera: np.ndarray) -> RenderedView:
         from ..render import rasterize
 
         t0 = time.perf_counter()
-        view_seed = [self.cfg.seed, im_id]
-        gains = view_lighting(self.cfg.appearance, view_seed)  # None unless appearance randomisation is on
+        gains = view_lighting(self.cfg.appearance, [self.cfg.seed, im_id])  # None unless randomised
         prepared = self.prepared if gains is None else relight(self.prepared, gains)
-        out = rasterize(prepared, self.cam, world_from_camera)
-        t_render = time.perf_counter() - t0
+        out = rasterize(prepared, self.cam, world_from_camera, count_alone=True)
+        t1 = time.perf_counter()
+        gts = bop.view_ground_truth(self.scene.flowers, world_from_camera, self.cam.K, self.cam.width,
+                                    self.cam.height, out.flower_id, out.px_count_alone or {})
+        return RenderedView(im_id, np.asarray(world_from_camera), out, gts, t0, t1 - t0, time.perf_counter() - t1)
+
+    def write(self, v: RenderedView) -> dict:
+        """Write the view's images, then its part file; returns the part."""
+        t0 = time.perf_counter()
+        view_seed = [self.cfg.seed, v.im_id]
+        out = v.out
         # off: the render's colour, quantised; on: randomised from the view's seed (labels untouched)
         rgb_u8 = apply_appearance(out.rgb, out.alpha, out.depth, out.flower_id, self.cfg.appearance, view_seed)
-        rng = np.random.default_rng([self.cfg.seed, im_id, 7])
+        rng = np.random.default_rng([self.cfg.seed, v.im_id, 7])
         depth = simulate_depth(out.depth, rng, self.sensor)
-        K = self.cam.K
-        # a first pass lists candidate flowers; their unoccluded pixel counts need their disc boxes
-        pre = bop.view_ground_truth(self.scene.flowers, world_from_camera, K, self.cam.width, self.cam.height,
-                                    out.flower_id, {})
-        counts = self.unoccluded_counts(pre, world_from_camera)
-        gts = bop.view_ground_truth(self.scene.flowers, world_from_camera, K, self.cam.width, self.cam.height,
-                                    out.flower_id, counts)
-        files = bop.write_view_files(self.root, im_id, rgb_u8, depth, out.flower_id, gts, self.cfg.sensor.depth_scale_mm)
-        part = {"im_id": im_id, "camera": bop.camera_record(K, world_from_camera, self.cfg.sensor.depth_scale_mm),
-                "gts": gts, "time_render_s": t_render, "time_total_s": time.perf_counter() - t0,
-                "n_blends": int(out.n_blends), "files": bop.file_records(self.root, files)}
-        write_json_atomic(bop.scene_dir(self.root) / ".parts" / f"{im_id:06d}.json", part, indent=None)
+        t1 = time.perf_counter()
+        files = bop.encode_view_files(self.root, v.im_id, rgb_u8, depth, out.flower_id, v.gts,
+                                      self.cfg.sensor.depth_scale_mm)
+        # each file atomically; several at once, so that their fsyncs overlap
+        for f in [self._io().submit(write_bytes_atomic, p, data) for p, data in files]:
+            f.result()
+        records = bop.byte_records(self.root, files)
+        t2 = time.perf_counter()
+        part = {"im_id": v.im_id,
+                "camera": bop.camera_record(self.cam.K, v.world_from_camera, self.cfg.sensor.depth_scale_mm),
+                "gts": v.gts, "time_render_s": v.t_render_s, "time_total_s": time.perf_counter() - v.t_start,
+                "time_stages_s": {"render": v.t_render_s, "labels": v.t_labels_s, "depth_model": t1 - t0,
+                                  "writes": t2 - t1},
+                "n_blends": int(out.n_blends), "files": records}
+        write_json_atomic(bop.scene_dir(self.root) / ".parts" / f"{v.im_id:06d}.json", part, indent=None)
         return part
+
+    def render_view(self, im_id: int, world_from_camera: np.ndarray) -> dict:
+        """Render and write one view on this thread; returns its part."""
+        return self.write(self.render(im_id, world_from_camera))
+
+
+class ViewWriter:
+    """Runs :meth:`ViewRenderer.write` on one thread of its own, at most ``depth`` views queued
+    (each holds its images in memory). ``submit`` renders on the caller's thread and returns a
+    future of the part; leaving the ``with`` block waits for every write (an error in one is
+    raised by its future's ``result()``)."""
+
+    def __init__(self, vr: ViewRenderer, depth: int = 2):
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.vr = vr
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="flope-view-writer")
+        self._slots = threading.BoundedSemaphore(max(1, depth))
+
+    def submit(self, im_id: int, world_from_camera: np.ndarray):
+        v = self.vr.render(im_id, world_from_camera)
+        self._slots.acquire()
+        try:
+            fut = self._pool.submit(self.vr.write, v)
+        except BaseException:
+            self._slots.release()
+            raise
+        fut.add_done_callback(lambda _f: self._slots.release())
+        return fut
+
+    def close(self, cancel: bool = False) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=cancel)
+
+    def __enter__(self) -> "ViewWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(cancel=exc_type is not None)
+
+
+def render_views(vr: ViewRenderer, views, on_done: Callable[[dict], None] | None = None) -> dict[int, dict]:
+    """Render and write ``views`` (pairs (im_id, world_from_camera)) in order, each view's files
+    written while the next one renders; returns {im_id: part}. ``on_done`` gets each part as its
+    files are written."""
+    parts: dict[int, dict] = {}
+    pending: list = []
+
+    def collect(block: bool) -> None:
+        while pending and (block or pending[0].done()):
+            d = pending.pop(0).result()
+            parts[d["im_id"]] = d
+            if on_done:
+                on_done(d)
+
+    with ViewWriter(vr) as w:
+        for im_id, pose in views:
+            pending.append(w.submit(im_id, np.asarray(pose)))
+            collect(False)
+        collect(True)
+    return parts
 
 
 _WORKER: ViewRenderer | None = None
@@ -391,12 +446,13 @@ def render_dataset(scene_path: str | Path, out: str | Path, cfg: RenderConfig, o
         progress(reused, cfg.views)
     if todo:
         if cfg.workers <= 1:
-            vr = ViewRenderer(scene, cfg, root)
-            for i in todo:
-                parts[i] = vr.render_view(i, np.asarray(poses[i]))
+            def one_done(d: dict) -> None:
+                nonlocal done_now
                 done_now += 1
                 if progress:
                     progress(reused + done_now, cfg.views)
+
+            parts.update(render_views(ViewRenderer(scene, cfg, root), [(i, poses[i]) for i in todo], one_done))
         else:
             import multiprocessing as mp
 

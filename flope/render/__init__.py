@@ -41,7 +41,8 @@ def _resolve_degree(prep: PreparedGaussians, sh_degree: int | None) -> int:
 
 def rasterize(gaussians: GaussianCloud | PreparedGaussians, camera: PinholeCamera, world_from_camera: np.ndarray,
               *, background_rgb=(0.0, 0.0, 0.0), near: float = 0.01, far: float = 100.0,
-              sh_degree: int | None = None, backend: str = "auto", tile_size: int = 16) -> RenderOutput:
+              sh_degree: int | None = None, backend: str = "auto", tile_size: int = 16,
+              count_alone: bool = False) -> RenderOutput:
     """Render one view of a 3DGS scene.
 
     ``gaussians``: a :class:`GaussianCloud` (activated on every call) or a
@@ -49,6 +50,9 @@ def rasterize(gaussians: GaussianCloud | PreparedGaussians, camera: PinholeCamer
     ``world_from_camera``: (4, 4) pose, OpenCV camera axes. ``sh_degree``: None = all the
     cloud has (a larger request is clipped to it). Returns a :class:`RenderOutput`
     (rgb, median z-depth, alpha, flower_id, n_blends, timings in seconds per stage).
+    ``count_alone``: also fill ``px_count_alone``, each flower's pixel count when its Gaussians
+    are rendered alone (the numba backend takes it from the same pass; the others render each
+    flower alone).
     """
     if backend not in _BACKENDS:
         raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
@@ -70,16 +74,31 @@ def rasterize(gaussians: GaussianCloud | PreparedGaussians, camera: PinholeCamer
     kw = dict(background_rgb=bg, near=float(near), far=float(far), tile_size=int(tile_size))
     if backend == "numba":
         from .numba_backend import rasterize_numba
-        out = rasterize_numba(prep, camera, T, sh_degree=deg, **kw)
+        out = rasterize_numba(prep, camera, T, sh_degree=deg, count_alone=count_alone, **kw)
     elif backend == "reference":
         from .reference import rasterize_reference
         out = rasterize_reference(prep, camera, T, sh_degree=deg, **kw)
     else:
         from .gsplat_backend import rasterize_gsplat
         out = rasterize_gsplat(prep, camera, T, sh_degree=deg, **kw)
+    if count_alone and out.px_count_alone is None:
+        out.px_count_alone = count_alone_by_rendering(prep, camera, T, backend=backend, sh_degree=deg, **kw)
     if not isinstance(gaussians, PreparedGaussians):
         out.timings["prepare"] = t_prep
         out.timings["total"] = out.timings.get("total", 0.0) + t_prep
+    return out
+
+
+def count_alone_by_rendering(prep: PreparedGaussians, camera: PinholeCamera, world_from_camera: np.ndarray,
+                             **kw) -> dict[int, int]:
+    """``{flower id: pixels of that flower in a render of its Gaussians alone}`` for every flower
+    id of ``prep``, one full-frame render per flower (the definition ``count_alone`` computes)."""
+    out = {}
+    for fid in np.unique(prep.flower_id[prep.flower_id >= 0]).tolist():
+        alone = prepare_gaussians(prep.cloud.subset(prep.flower_id == fid))
+        n = int((rasterize(alone, camera, world_from_camera, **kw).flower_id == fid).sum())
+        if n:
+            out[int(fid)] = n
     return out
 
 

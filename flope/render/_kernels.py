@@ -406,3 +406,123 @@ def blend_kernel(tile_order, tile_start, tile_gauss, packed, params, fids, width
                 gm = tile_gauss[km] if km >= 0 else 0
                 out_depth[y0 + r, x0 + cc] = params[gm, P_Z] if km >= 0 else zero
                 out_id[y0 + r, x0 + cc] = fids[gm] if km >= 0 else -1
+
+
+@njit(parallel=True, cache=True)
+def flower_lists_kernel(tile_start, tile_gauss, fids, ftile_start, fk, ffid, count_only):
+    """The flower intersections of every tile, in the tile's depth order: ``fk`` their
+    intersection indices (into ``tile_gauss`` / ``packed``), ``ffid`` their flower ids,
+    ``ftile_start`` the per-tile offsets. ``count_only``: fill only ``ftile_start[1:]`` with
+    the per-tile counts (the caller sizes ``fk`` / ``ffid`` from their sum)."""
+    nt = tile_start.size - 1
+    if count_only:
+        for t in prange(nt):
+            n = 0
+            for k in range(tile_start[t], tile_start[t + 1]):
+                if fids[tile_gauss[k]] >= 0:
+                    n += 1
+            ftile_start[t + 1] = n
+        return
+    for t in prange(nt):
+        j = ftile_start[t]
+        for k in range(tile_start[t], tile_start[t + 1]):
+            f = fids[tile_gauss[k]]
+            if f >= 0:
+                fk[j] = k
+                ffid[j] = f
+                j += 1
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def alone_count_kernel(ftiles, ftile_start, fk, ffid, packed, width, height, tile, ntx, counts):
+    """Per tile of ``ftiles`` and per flower with Gaussians in it: the number of the tile's
+    pixels whose median Gaussian is that flower's when the flower's Gaussians are rendered
+    ALONE (nothing else in the scene), i.e. where its own accumulated opacity first reaches
+    0.5 -- exactly the pixels of that flower in ``blend_kernel``'s id map of a render of the
+    flower alone (same support, alpha, threshold and termination arithmetic).
+    ``counts[j]`` gets the count at the first flower intersection j of each (tile, flower)
+    group, 0 at the others; summing ``counts`` by ``ffid`` gives each flower's pixel count."""
+    amin = np.float32(ALPHA_MIN)
+    amax = np.float32(ALPHA_MAX)
+    tmin = np.float32(T_MIN)
+    half = np.float32(0.5)
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    two = np.float32(2.0)
+    lo_exp = np.float32(-8.0)
+    pad = np.float32(1.0001)
+    lanes = np.arange(tile).astype(np.float32)
+    for it in prange(ftiles.size):
+        t = ftiles[it]
+        ty = t // ntx
+        tx = t - ty * ntx
+        x0 = tx * tile
+        y0 = ty * tile
+        nrows = min(tile, height - y0)
+        ncols = min(tile, width - x0)
+        ylast = y0 + nrows - 1
+        x0f = np.float32(x0)
+        s = ftile_start[t]
+        e = ftile_start[t + 1]
+        handled = np.zeros(e - s, np.bool_)
+        T = np.empty((tile, tile), np.float32)
+        MED = np.empty((tile, tile), np.bool_)
+        for j0 in range(s, e):
+            counts[j0] = 0
+            if handled[j0 - s]:
+                continue
+            f = ffid[j0]
+            T[:, :] = one
+            MED[:, :] = False
+            for j in range(j0, e):
+                if ffid[j] != f:
+                    continue
+                handled[j - s] = True
+                k = fk[j]
+                mx = packed[k, P_MX]
+                my = packed[k, P_MY]
+                a = packed[k, P_A]
+                b = packed[k, P_B]
+                c = packed[k, P_C]
+                o = packed[k, P_O]
+                ey = packed[k, P_EY] * pad
+                dx0 = x0f - mx
+                r0 = max(y0, np.int64(math.ceil(my - ey)))
+                r1 = min(ylast, np.int64(math.floor(my + ey)))
+                for py in range(r0, r1 + 1):
+                    dy = np.float32(py) - my
+                    b2dy = two * b * dy
+                    cdy2 = c * dy * dy
+                    r = py - y0
+                    if tile == 16:
+                        for lane in range(16):
+                            dx = dx0 + lanes[lane]
+                            q = (a * dx + b2dy) * dx + cdy2
+                            al = min(amax, o * _exp_neg(max(-half * q, lo_exp)))
+                            Ti = T[r, lane]
+                            tT = Ti * (one - al)
+                            ok = al >= amin
+                            contrib = ok & (tT >= tmin)
+                            med = contrib & (Ti > half) & (tT <= half)
+                            MED[r, lane] = True if med else MED[r, lane]
+                            newdone = ok & (contrib ^ True) & (Ti > zero)
+                            T[r, lane] = tT if contrib else (-Ti if newdone else Ti)
+                    else:
+                        for lane in range(tile):
+                            dx = dx0 + lanes[lane]
+                            q = (a * dx + b2dy) * dx + cdy2
+                            al = min(amax, o * _exp_neg(max(-half * q, lo_exp)))
+                            Ti = T[r, lane]
+                            tT = Ti * (one - al)
+                            ok = al >= amin
+                            contrib = ok & (tT >= tmin)
+                            med = contrib & (Ti > half) & (tT <= half)
+                            MED[r, lane] = True if med else MED[r, lane]
+                            newdone = ok & (contrib ^ True) & (Ti > zero)
+                            T[r, lane] = tT if contrib else (-Ti if newdone else Ti)
+            n = 0
+            for r in range(nrows):
+                for cc in range(ncols):
+                    if MED[r, cc]:
+                        n += 1
+            counts[j0] = n

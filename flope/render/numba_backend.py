@@ -112,19 +112,56 @@ def blend(tile_start, tile_gauss, params, fids, camera: PinholeCamera, tile_size
             K.blend_kernel(*args)
     else:  # pragma: no cover
         K.blend_kernel(*args)
-    return rgb, alpha, depth, ids, int(tile_blends.sum())
+    return rgb, alpha, depth, ids, int(tile_blends.sum()), packed
+
+
+def alone_pixel_counts(tile_start, tile_gauss, packed, fids, camera: PinholeCamera, tile_size: int,
+                       ntx: int) -> dict[int, int]:
+    """``{flower id: pixel count of that flower rendered alone}`` for every flower with a
+    Gaussian in some tile, from the view's own projection and tile lists (no second render):
+    per tile, each flower's Gaussians (already depth sorted) are composited on their own."""
+    n_t = tile_start.size - 1
+    ftile_start = np.zeros(n_t + 1, np.int64)
+    none = np.empty(0, np.int64)
+    K.flower_lists_kernel(tile_start, tile_gauss, fids, ftile_start, none, none.astype(np.int32), True)
+    np.cumsum(ftile_start, out=ftile_start)
+    m = int(ftile_start[-1])
+    if m == 0:
+        return {}
+    fk = np.empty(m, np.int64)
+    ffid = np.empty(m, np.int32)
+    K.flower_lists_kernel(tile_start, tile_gauss, fids, ftile_start, fk, ffid, False)
+    work = np.diff(ftile_start)
+    ftiles = np.flatnonzero(work).astype(np.int32)
+    ftiles = ftiles[np.argsort(-work[ftiles], kind="stable")]  # heaviest first
+    counts = np.zeros(m, np.int64)
+    args = (ftiles, ftile_start, fk, ffid, packed, camera.width, camera.height, tile_size, ntx, counts)
+    if _chunksize is not None:
+        with _chunksize(1):
+            K.alone_count_kernel(*args)
+    else:  # pragma: no cover
+        K.alone_count_kernel(*args)
+    ids = np.unique(ffid)
+    per = np.bincount(np.searchsorted(ids, ffid), weights=counts, minlength=ids.size)
+    return {int(f): int(c) for f, c in zip(ids, per) if c}
 
 
 def rasterize_numba(gaussians: PreparedGaussians, camera: PinholeCamera, world_from_camera: np.ndarray, *,
                     background_rgb=(0.0, 0.0, 0.0), near: float = 0.01, far: float = 100.0,
-                    sh_degree: int = 0, tile_size: int = 16) -> RenderOutput:
+                    sh_degree: int = 0, tile_size: int = 16, count_alone: bool = False) -> RenderOutput:
     t0 = time.perf_counter()
     params, z, rect, ntiles = project(gaussians, camera, world_from_camera, near, far, sh_degree, tile_size)
     t1 = time.perf_counter()
     tile_start, tile_gauss, ntx, _ = sort_into_tiles(params, z, rect, ntiles, camera, tile_size)
     t2 = time.perf_counter()
-    rgb, alpha, depth, ids, nb = blend(tile_start, tile_gauss, params, gaussians.flower_id, camera, tile_size,
-                                       ntx, background_rgb)
+    rgb, alpha, depth, ids, nb, packed = blend(tile_start, tile_gauss, params, gaussians.flower_id, camera,
+                                               tile_size, ntx, background_rgb)
     t3 = time.perf_counter()
-    return RenderOutput(rgb=rgb, depth=depth, alpha=alpha, flower_id=ids, n_blends=nb,
-                        timings={"project": t1 - t0, "sort": t2 - t1, "blend": t3 - t2, "total": t3 - t0})
+    timings = {"project": t1 - t0, "sort": t2 - t1, "blend": t3 - t2}
+    alone = None
+    if count_alone:
+        alone = alone_pixel_counts(tile_start, tile_gauss, packed, gaussians.flower_id, camera, tile_size, ntx)
+        timings["alone"] = time.perf_counter() - t3
+    timings["total"] = time.perf_counter() - t0
+    return RenderOutput(rgb=rgb, depth=depth, alpha=alpha, flower_id=ids, n_blends=nb, timings=timings,
+                        px_count_alone=alone)

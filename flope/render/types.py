@@ -42,6 +42,9 @@ class RenderOutput:
     - ``flower_id`` (H, W) int32, flower id of that same Gaussian; -1 where none / no ids
     - ``n_blends``: number of Gaussian-pixel alpha evaluations (see the backend's docs)
     - ``timings``: seconds per stage
+    - ``px_count_alone``: with ``count_alone=True``, ``{flower id: number of pixels whose
+      flower_id would be that flower if its Gaussians were rendered alone}`` (BOP
+      ``px_count_all``) for every flower with a Gaussian in the view; else None
     """
 
     rgb: np.ndarray
@@ -50,3 +53,4 @@ class RenderOutput:
     flower_id: np.ndarray
     n_blends: int = 0
     timings: dict[str, float] = field(default_factory=dict)
+    px_count_alone: dict[int, int] | None = None
