@@ -212,13 +212,19 @@ def scene_import(ply: Path = typer.Argument(..., help="A 3DGS .ply (INRIA / gspl
                   f"{int((g.flower_id >= 0).sum()):,} Gaussians assigned to flowers")
 
 
-def render_with_progress(scene: Path, out: Path, cfg, overwrite: bool) -> dict:
+def render_with_progress(scene: Path, out: Path | str, cfg, overwrite: bool, ray_options=None) -> dict:
+    """``flope render``'s work with a progress bar: on this machine, or (``ray_options``, a
+    :class:`flope.cluster.RayOptions`) as Ray tasks, ``out`` then a folder or an fsspec URI."""
     from .dataset import render_dataset
 
     with _progress() as prog:
-        task = prog.add_task(f"render {out.name}", total=cfg.views)
-        summary = render_dataset(scene, out, cfg, overwrite=overwrite,
-                                 progress=lambda done, total: prog.update(task, completed=done))
+        task = prog.add_task(f"render {Path(str(out)).name}", total=cfg.views)
+        bar = lambda done, total: prog.update(task, completed=done)  # noqa: E731
+        if ray_options is not None:
+            from .cluster import render_dataset_ray
+
+            return render_dataset_ray(scene, out, cfg, overwrite=overwrite, progress=bar, options=ray_options)
+        summary = render_dataset(scene, out, cfg, overwrite=overwrite, progress=bar)
     return summary
 
 
@@ -230,7 +236,8 @@ _RENDER_OPTIONS = {"views": "--views", "seed": "--seed", "width": "--width", "he
 @app.command("render")
 @reports_errors
 def render(scene: Path = typer.Argument(..., help="Scene folder."),
-           out: Path = typer.Argument(..., help="Dataset folder to write (BOP format)."),
+           out: str = typer.Argument(..., help="Dataset folder to write (BOP format); with --ray also an fsspec URI "
+                                           "(s3://bucket/folder, gs://..., file:///path)."),
            views: int = typer.Option(100, help="Number of views."),
            seed: int = typer.Option(0, help="Seed of the camera poses and sensor noise."),
            width: int = typer.Option(REF_WIDTH_PX, help="Image width (px)."), height: int = typer.Option(REF_HEIGHT_PX, help="Image height (px)."),
@@ -240,7 +247,10 @@ def render(scene: Path = typer.Argument(..., help="Scene folder."),
            overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty folder that holds another dataset."),
            sheet: bool = typer.Option(True, help="Write contact_sheet.png."),
            appearance: Literal["none", "train"] = typer.Option(
-               "none", help="RGB randomisation: none (evaluation renders) or train (AppearanceConfig.training()).")) -> None:
+               "none", help="RGB randomisation: none (evaluation renders) or train (AppearanceConfig.training())."),
+           ray: bool = typer.Option(False, "--ray", help="Render the views as Ray tasks (needs flope[ray]): on the "
+                                    "cluster of --ray-address or RAY_ADDRESS, else on a local one started for the job."),
+           ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --ray).")) -> None:
     """Render a labelled RGB-D dataset (resumes an interrupted run of the same command)."""
     from .dataset import BopDataset, RenderConfig, make_contact_sheet
     from .dataset.appearance import AppearanceConfig
@@ -257,10 +267,27 @@ def render(scene: Path = typer.Argument(..., help="Scene folder."),
     except RenderConfigError as e:
         raise FlopeError(f"{_RENDER_OPTIONS.get(e.field, e.field)}: "
                          f"{e.problem.replace('sampler.max_dist_m', '--max-dist')}") from None
-    summary = render_with_progress(scene, out, cfg, overwrite)
+    from .cluster.storage import is_uri
+
+    if ray_address and not ray:
+        raise FlopeError("--ray-address: needs --ray")
+    if is_uri(out) and not ray:
+        raise FlopeError(f"{out}: a URI output needs --ray (without it, OUT is a local folder)")
+    ray_options = None
+    if ray:
+        from ._optional import require
+        from .cluster import RayOptions, parse_output
+
+        require("ray", "ray")
+        parse_output(out)  # an unknown protocol or a missing package: one line, before anything runs
+        ray_options = RayOptions(address=ray_address)
+    summary = render_with_progress(scene, out if is_uri(out) else Path(out), cfg, overwrite, ray_options)
+    if is_uri(out):
+        sheet = False
     if sheet:
         radii = {f.id: f.radius for f in load_scene(scene).flowers}
-        summary["contact_sheet"] = str(make_contact_sheet(BopDataset(out), out / "contact_sheet.png", radii=radii))
+        summary["contact_sheet"] = str(make_contact_sheet(BopDataset(Path(out)), Path(out) / "contact_sheet.png",
+                                                          radii=radii))
     typer.echo(json.dumps(summary, indent=2))
 
 

@@ -375,7 +375,7 @@ def _refuse_out_over_input(root: Path, scene_path: Path) -> None:
                          "outside it (a render never writes into or over its input)")
 
 
-def _intact_parts(root: Path, views: int) -> dict[int, dict]:
+def _intact_parts(root: Path, views: int, files_ok: Callable[[Path, dict], bool] = bop.files_intact) -> dict[int, dict]:
     """The finished views of an interrupted render that can be trusted: a part file that
     reads, names a planned view, and whose files are all still there with the size and
     hash it recorded. Any other part file is removed (that view is rendered again), and so
@@ -387,7 +387,7 @@ def _intact_parts(root: Path, views: int) -> dict[int, dict]:
         try:
             d = read_json(p)
             im_id = int(d["im_id"])
-            ok = p.name == f"{im_id:06d}.json" and 0 <= im_id < views and bop.files_intact(root, d.get("files"))
+            ok = p.name == f"{im_id:06d}.json" and 0 <= im_id < views and files_ok(root, d.get("files"))
         except (FormatError, KeyError, ValueError, TypeError, AttributeError):
             ok = False
         if ok:
@@ -397,9 +397,51 @@ def _intact_parts(root: Path, views: int) -> dict[int, dict]:
     return parts
 
 
+@dataclass
+class RenderJob:
+    """What a view runner gets (:func:`render_dataset`'s ``runner``): the scene, its folder, the
+    config, the dataset folder and the planned camera poses (``poses[im_id]``, 4x4 lists)."""
+
+    scene_path: Path
+    scene: Scene
+    cfg: RenderConfig
+    root: Path
+    poses: list
+
+
+# runner(job, todo im_ids, on_done(part)) -> {im_id: part}: renders and writes the views of ``todo``
+ViewRunner = Callable[[RenderJob, list, Callable[[dict], None]], dict]
+
+
+def local_runner(job: RenderJob, todo: list[int], on_done: Callable[[dict], None]) -> dict[int, dict]:
+    """The views of ``todo`` on this machine: in this process (``cfg.workers`` 1) or in a pool of
+    ``cfg.workers`` processes."""
+    cfg, root, poses = job.cfg, job.root, job.poses
+    if cfg.workers <= 1:
+        return render_views(ViewRenderer(job.scene, cfg, root), [(i, poses[i]) for i in todo], on_done)
+    import multiprocessing as mp
+
+    parts: dict[int, dict] = {}
+    threads = max(1, (os.cpu_count() or 1) // cfg.workers)
+    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                             initargs=(str(job.scene_path), cfg, str(root), threads, os.getpid())) as ex, \
+            _terminate_pool_on_exit(ex):
+        futs = [ex.submit(_work, i, poses[i]) for i in todo]
+        for fut in as_completed(futs):
+            d = fut.result()
+            parts[d["im_id"]] = d
+            on_done(d)
+    return parts
+
+
 def render_dataset(scene_path: str | Path, out: str | Path, cfg: RenderConfig, overwrite: bool = False,
-                   progress: Callable[[int, int], None] | None = None) -> dict:
+                   progress: Callable[[int, int], None] | None = None, runner: ViewRunner | None = None,
+                   files_ok: Callable[[Path, dict], bool] | None = None) -> dict:
     """Render ``cfg.views`` labelled views of the scene folder ``scene_path`` into ``out``.
+
+    ``runner`` renders the views still to do (default :func:`local_runner`; :mod:`flope.cluster`
+    has a Ray one); ``files_ok(root, records)`` says whether a finished view's files are intact
+    (default: the files under ``out`` have the recorded sizes and hashes).
 
     Refuses a ``cfg`` field out of range (:class:`RenderConfigError`, before anything is read or
     written). Resumes a previous, interrupted run of the same plan; refuses (``OutputExistsError``) a
@@ -436,7 +478,7 @@ def render_dataset(scene_path: str | Path, out: str | Path, cfg: RenderConfig, o
     diam = 2000.0 * max(f.radius for f in scene.flowers) if scene.flowers else 0.0
     write_json_atomic(root / "models_info.json", {str(bop.OBJ_ID): {"diameter": diam, "name": "flower",
                                                                     "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}})
-    parts = _intact_parts(root, cfg.views)
+    parts = _intact_parts(root, cfg.views, files_ok or bop.files_intact)
     todo = [i for i in range(cfg.views) if i not in parts]
     reused = cfg.views - len(todo)
     poses = plan["poses_world_from_camera"]
@@ -445,28 +487,19 @@ def render_dataset(scene_path: str | Path, out: str | Path, cfg: RenderConfig, o
     if progress:
         progress(reused, cfg.views)
     if todo:
-        if cfg.workers <= 1:
-            def one_done(d: dict) -> None:
-                nonlocal done_now
-                done_now += 1
-                if progress:
-                    progress(reused + done_now, cfg.views)
+        def one_done(d: dict) -> None:
+            nonlocal done_now
+            done_now += 1
+            if progress:
+                progress(reused + done_now, cfg.views)
 
-            parts.update(render_views(ViewRenderer(scene, cfg, root), [(i, poses[i]) for i in todo], one_done))
-        else:
-            import multiprocessing as mp
-
-            threads = max(1, (os.cpu_count() or 1) // cfg.workers)
-            with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                     initargs=(str(scene_path), cfg, str(root), threads, os.getpid())) as ex, \
-                    _terminate_pool_on_exit(ex):
-                futs = [ex.submit(_work, i, poses[i]) for i in todo]
-                for fut in as_completed(futs):
-                    d = fut.result()
-                    parts[d["im_id"]] = d
-                    done_now += 1
-                    if progress:
-                        progress(reused + done_now, cfg.views)
+        job = RenderJob(scene_path, scene, cfg, root, poses)
+        new = (runner or local_runner)(job, todo, one_done)
+        missing = [i for i in todo if i not in new]
+        if missing:
+            raise FlopeError(f"{root}: the render returned no result for view {missing[0]} "
+                             f"({len(missing)} views missing); run it again to render them")
+        parts.update(new)
     elapsed = time.perf_counter() - t0
     bop.merge_parts(root, list(range(cfg.views)), parts)
     plan["complete"] = True
