@@ -16,17 +16,21 @@ from pathlib import Path
 
 import pytest
 
+_TOKEN = __import__("secrets").token_hex(32)  # the test cluster's own auth token
+# this process joins the test cluster as a driver too: Ray reads its auth settings once
+os.environ.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=_TOKEN)
 ray = pytest.importorskip("ray")
 pytest.importorskip("fsspec")
 
 from conftest import write_toy_scene  # noqa: E402
 from flope.dataset import RenderConfig, render_dataset  # noqa: E402
+from flope.errors import FlopeError  # noqa: E402
 from flope.views import ViewSamplerConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 LABELS = ("scene_gt.json", "scene_gt_info.json", "scene_camera.json")
 VIEWS, W, H, SEED = 8, 160, 120, 3
-SAMPLER = dict(min_dist_m=0.12, max_dist_m=0.3, flower_target_prob=1.0, look_jitter_m=0.0)
+SAMPLER = dict(min_dist_m=0.12, max_dist_m=0.3)  # what the CLI options below set
 
 
 def _cfg(views=VIEWS, width=W, height=H) -> RenderConfig:
@@ -34,7 +38,8 @@ def _cfg(views=VIEWS, width=W, height=H) -> RenderConfig:
 
 
 def _env() -> dict:
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), RAY_USAGE_STATS_ENABLED="0")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), RAY_USAGE_STATS_ENABLED="0",
+               RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=_TOKEN)
     env.setdefault("NUMBA_CACHE_DIR", str(Path(sys.prefix) / "numba-cache"))
     return env
 
@@ -45,18 +50,21 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _cluster_pids(temp_dir: str) -> list[int]:
-    """The processes of the test's own cluster: those whose command line names its temp dir."""
+def _cluster_procs(temp_dir: str) -> list:
+    """The processes of the test's own cluster: those whose command line names its temp dir,
+    and their descendants (Ray's agents and workers rename themselves)."""
     import psutil
 
-    pids = []
+    found = {}
     for p in psutil.process_iter(["pid", "cmdline"]):
         try:
-            if any(temp_dir in a for a in (p.info["cmdline"] or [])):
-                pids.append(p.info["pid"])
+            if p.pid != os.getpid() and any(temp_dir in a for a in (p.info["cmdline"] or [])):
+                found[p.pid] = p
+                for c in p.children(recursive=True):
+                    found[c.pid] = c
         except (psutil.NoSuchProcess, psutil.AccessDenied):
             pass
-    return pids
+    return list(found.values())
 
 
 @pytest.fixture(scope="module")
@@ -81,13 +89,13 @@ def cluster():
     finally:
         if ray.is_initialized():
             ray.shutdown()
-        procs = [psutil.Process(pid) for pid in _cluster_pids(temp_dir) if pid != os.getpid()]
+        procs = _cluster_procs(temp_dir)
         for p in procs:
             try:
                 p.terminate()
             except psutil.NoSuchProcess:
                 pass
-        _, alive = psutil.wait_procs(procs, timeout=10)
+        _, alive = psutil.wait_procs(procs, timeout=4)
         for p in alive:
             p.kill()
 
@@ -121,29 +129,51 @@ def _render_args(scene: Path, out: str, views=VIEWS, width=W, height=H) -> list[
             "--height", str(height), "--min-dist", "0.12", "--max-dist", "0.3", "--no-sheet"]
 
 
+@pytest.fixture(scope="module")
+def driver(cluster):
+    """This process connected to the test cluster as a Ray driver (one job for the tests below)."""
+    from flope.cluster import RayOptions, connect
+
+    try:
+        connect(RayOptions(address=cluster["address"]))
+        yield RayOptions(address=cluster["address"])
+    finally:
+        ray.shutdown()
+
+
 def test_ray_render_labels_match_the_plain_render_byte_for_byte(cluster, scene, plain, tmp_path):
-    """`flope render --ray` on the two-node cluster, to a local folder and to a file:// URI:
-    the same labels, byte for byte, and the same image files as the render on one machine."""
+    """`flope render --ray` on the two-node cluster named by RAY_ADDRESS: the same labels, byte
+    for byte, and the same image files as the render on one machine."""
     out = tmp_path / "ray_ds"
-    r = _flope(_render_args(scene, str(out)) + ["--ray", "--ray-address", cluster["address"]], cluster["env"])
+    env = dict(cluster["env"], RAY_ADDRESS=cluster["address"])
+    r = _flope(_render_args(scene, str(out)) + ["--ray"], env)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads(r.stdout[r.stdout.index("{"):])
     assert summary["rendered"] == VIEWS and summary["ray_tasks_at_once"] == 3  # 2 + 1 CPUs: both nodes used
     _same_labels(plain, out)
     for f in (plain / "synth/000000").rglob("*.png"):
         assert (out / f.relative_to(plain)).read_bytes() == f.read_bytes()
-    # the same through RAY_ADDRESS, to a file:// URI (uploaded by the tasks, not written in place)
+
+
+def test_ray_render_to_a_file_uri(driver, scene, plain, tmp_path):
+    """To a file:// URI the tasks upload each view (part file last) and the driver the label
+    files: the same labels; a second run finds every view there and renders none."""
+    from flope.cluster import render_dataset_ray
+
     remote = tmp_path / "remote"
-    env = dict(cluster["env"], RAY_ADDRESS=cluster["address"])
-    r = _flope(_render_args(scene, f"file://{remote}") + ["--ray"], env)
-    assert r.returncode == 0, r.stderr[-2000:]
+    s = render_dataset_ray(scene, f"file://{remote}", _cfg(), options=driver)
+    assert s["rendered"] == VIEWS and s["out"] == f"file://{remote}"
     for name in LABELS:
         assert (remote / "synth/000000" / name).read_bytes() == (plain / "synth/000000" / name).read_bytes()
     assert json.loads((remote / "flope_dataset.json").read_text())["complete"] is True
-    assert not [p for p in remote.rglob(".*.up")]
-    # a second run finds every view there and renders none
-    r = _flope(_render_args(scene, f"file://{remote}") + ["--ray"], env)
-    assert r.returncode == 0 and json.loads(r.stdout[r.stdout.index("{"):])["reused"] == VIEWS
+    assert not list(remote.rglob(".*.up"))
+    for f in (plain / "synth/000000").rglob("*.png"):
+        assert (remote / f.relative_to(plain)).read_bytes() == f.read_bytes()
+    # a view whose image went missing is rendered again, the others are kept
+    (remote / "synth/000000/depth/000002.png").unlink()
+    s = render_dataset_ray(scene, f"file://{remote}", _cfg(), options=driver)
+    assert (s["reused"], s["rendered"]) == (VIEWS - 1, 1)
+    assert (remote / "synth/000000/depth/000002.png").read_bytes() == (plain / "synth/000000/depth/000002.png").read_bytes()
 
 
 def crash_on_first_try(scene, cfg, views, root, dest_uri, threads, key):
@@ -157,42 +187,46 @@ def crash_on_first_try(scene, cfg, views, root, dest_uri, threads, key):
     return render_shard(scene, cfg, views, root, dest_uri, threads, key)
 
 
-def test_a_worker_that_dies_is_retried_and_the_dataset_is_complete(cluster, scene, plain, tmp_path):
-    from flope.cluster import RayOptions, render_dataset_ray
+def test_a_worker_that_dies_is_retried_and_the_dataset_is_complete(driver, scene, plain, tmp_path):
+    from dataclasses import replace
+
+    from flope.cluster import render_dataset_ray
 
     out = tmp_path / "ds"
-    s = render_dataset_ray(scene, out, _cfg(), options=RayOptions(address=cluster["address"], views_per_task=2),
-                           task=crash_on_first_try)
+    s = render_dataset_ray(scene, out, _cfg(), options=replace(driver, views_per_task=2), task=crash_on_first_try)
     assert (tmp_path / "worker-died").exists()  # the first try of view 0's task did die
     assert s["rendered"] == VIEWS
     _same_labels(plain, out)
     # without retries the lost task fails the render with one line, and the finished views stay
     out2 = tmp_path / "again" / "ds"
-    with pytest.raises(Exception, match=r"a render task failed .*run the same command again to resume"):
-        render_dataset_ray(scene, out2, _cfg(), options=RayOptions(address=cluster["address"], views_per_task=2,
-                                                                   max_retries=0), task=crash_on_first_try)
-    ray.shutdown()
+    with pytest.raises(FlopeError, match=r"a render task failed .*run the same command again to resume"):
+        render_dataset_ray(scene, out2, _cfg(), options=replace(driver, views_per_task=2, max_retries=0),
+                           task=crash_on_first_try)
+    assert (tmp_path / "again" / "worker-died").exists()
 
 
-def test_a_stopped_driver_resumes(cluster, scene, tmp_path):
-    """The driver is killed once a few views are done; the same command finishes the dataset,
-    keeping the views done before, with the labels of a plain render."""
-    views, width, height = 24, 320, 240
+@pytest.mark.slow  # about a minute on 2 shared cores: a CLI driver started, killed, the render resumed
+def test_a_stopped_driver_resumes(cluster, driver, scene, tmp_path):
+    """The driver (`flope render --ray --ray-address`) is killed once a few views are done; the
+    same render finishes the dataset, keeping the views done before, with the labels of a plain
+    render."""
+    from flope.cluster import render_dataset_ray
+
+    views, width, height = 16, 240, 180
     out = tmp_path / "ds"
     args = _render_args(scene, str(out), views, width, height) + ["--ray", "--ray-address", cluster["address"]]
     proc = subprocess.Popen([sys.executable, "-m", "flope.cli", *args], env=cluster["env"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     parts = out / "synth/000000/.parts"
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 180 and proc.poll() is None and len(list(parts.glob("*.json"))) < 2:
+    while time.monotonic() - t0 < 120 and proc.poll() is None and len(list(parts.glob("*.json"))) < 2:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait(30)
     done_before = len(list(parts.glob("*.json")))
     assert 2 <= done_before < views, done_before
-    r = _flope(args, cluster["env"])
-    assert r.returncode == 0, r.stderr[-2000:]
-    s = json.loads(r.stdout[r.stdout.index("{"):])
+    assert json.loads((out / "flope_dataset.json").read_text())["complete"] is False
+    s = render_dataset_ray(scene, out, _cfg(views, width, height), options=driver)
     assert s["reused"] >= done_before - 3 and s["reused"] + s["rendered"] == views and s["rendered"] > 0
     ref = tmp_path / "plain"
     render_dataset(scene, ref, _cfg(views, width, height))
@@ -200,19 +234,25 @@ def test_a_stopped_driver_resumes(cluster, scene, tmp_path):
         assert (ref / "synth/000000" / name).read_bytes() == (out / "synth/000000" / name).read_bytes()
 
 
-def test_outputs_are_validated_with_one_line_errors(scene, tmp_path):
-    env = _env()
+def test_outputs_are_validated_with_one_line_errors(scene, tmp_path, monkeypatch, capsys):
+    from flope.cli import main
+
+    def run(args: list[str]) -> tuple[int, str]:
+        with pytest.raises(SystemExit) as e:
+            main(args)
+        return e.value.code, capsys.readouterr().err
+
     for uri, msg in (("nope://bucket/ds", "unknown storage protocol 'nope'"),
                      ("s3://bucket/ds", "the s3:// protocol needs a package that is not installed")):
-        r = _flope(_render_args(scene, uri) + ["--ray"], env)
-        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = _flope(_render_args(scene, f"file://{tmp_path}/x"), env)
-    assert r.returncode == 2 and "a URI output needs --ray" in r.stderr
+        code, err = run(_render_args(scene, uri) + ["--ray"])
+        assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+    code, err = run(_render_args(scene, f"file://{tmp_path}/x"))
+    assert code == 2 and "a URI output needs --ray" in err
     # without ray installed, --ray names the extra to install
-    code = ("import sys; sys.modules['ray'] = None; from flope.cli import main; "
-            f"sys.exit(main({_render_args(scene, str(tmp_path / 'x')) + ['--ray']!r}))")
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and 'this command needs ray: pip install "flope[ray]"' in r.stderr, r.stderr
+    monkeypatch.setitem(sys.modules, "ray", None)
+    code, err = run(_render_args(scene, str(tmp_path / "x")) + ["--ray"])
+    assert code == 2 and 'this command needs ray: pip install "flope[ray]"' in err, err
+    assert not (tmp_path / "x").exists()
 
 
 def test_memory_store_uploads_whole_files_and_lists_sizes(tmp_path):
