@@ -282,3 +282,32 @@ def test_memory_store_uploads_whole_files_and_lists_sizes(tmp_path):
     import fsspec
 
     fsspec.filesystem("memory").rm("/bucket", recursive=True)
+
+
+def test_fit_render_stage_through_ray(driver, scene, tmp_path):
+    """`flope fit --ray`: the fit's render stage through a RayRunner writes the same sets, label
+    for label, as on this machine, and counts the cluster's task slots as its workers."""
+    from dataclasses import replace
+
+    from flope.cluster import RayRunner
+    from flope.fit.config import FitConfig
+    from flope.fit.progress import FitProgress
+    from flope.fit.renders import run_render_stage
+    from flope.fit.run import fit_args
+    from flope.fit.state import FitState
+
+    base = FitConfig(hours=1.0, device="cpu")
+    cfg = replace(base, render=replace(base.render, width=W, height=H, workers=1, probe_views=2, train_views=3,
+                                       val_views=2, test_views=2))
+    results = {}
+    for name, runner in (("local", None), ("ray", RayRunner(driver))):
+        st = FitState.open(tmp_path / name, fit_args(scene, None, cfg), "flope fit")
+        st.begin("render", 60.0)
+        _, results[name] = run_render_stage(st, scene, None, cfg, 60.0, FitProgress(), runner=runner)
+        if runner is not None:
+            assert st.record("render")["plan"]["workers"] == 3
+    for s in ("train", "val", "test"):
+        assert results["ray"]["sets"][s]["views"] == results["local"]["sets"][s]["views"]
+        for name in LABELS:
+            rel = Path("work/render") / s / "synth/000000" / name
+            assert (tmp_path / "ray" / rel).read_bytes() == (tmp_path / "local" / rel).read_bytes(), (s, name)

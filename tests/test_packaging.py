@@ -141,7 +141,7 @@ def _run_hidden(hidden: set[str], code: str, *args: str) -> subprocess.Completed
 
 
 ALL_OPTIONAL = {"torch", "torchvision", "ultralytics", "onnx", "onnxruntime", "transformers", "matplotlib",
-                "viser", "roboticstoolbox", "spatialmath", "gsplat", "openvino"}
+                "viser", "roboticstoolbox", "spatialmath", "gsplat", "openvino", "ray", "fsspec"}
 
 
 def test_core_imports_without_any_extra():

@@ -65,7 +65,9 @@ class RayOptions:
 def connect(options: RayOptions):
     """The ``ray`` module, connected: to ``options.address``, else ``RAY_ADDRESS``, else to a
     local cluster started now (Ray stops it when this process ends)."""
-    ray = require("ray", "ray")
+    require("ray", "ray")  # a missing ray: one line naming the extra
+    import ray
+
     if ray.is_initialized():
         return ray
     address = options.address or os.environ.get("RAY_ADDRESS") or None

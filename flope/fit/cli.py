@@ -43,15 +43,26 @@ def fit_command(scene: Path = typer.Argument(..., help="Scene folder of the plan
                 test_scene: Optional[Path] = typer.Option(None, help="A second plant's scene folder: Table I on it too (rendered like the test set)."),
                 seed: int = typer.Option(0, help="Seed of the training stages."),
                 config: Optional[Path] = typer.Option(None, help='JSON of other FitConfig fields to change, e.g. {"detector": {"imgsz": 640}}.'),
-                overwrite: bool = typer.Option(False, "--overwrite", help="Start again in an OUT that holds a fit with other arguments (removes only that fit's files).")) -> None:
+                overwrite: bool = typer.Option(False, "--overwrite", help="Start again in an OUT that holds a fit with other arguments (removes only that fit's files)."),
+                ray: bool = typer.Option(False, "--ray", help="Run the render stage's views as Ray tasks (needs flope[ray]): on the cluster of --ray-address or RAY_ADDRESS, else a local one; OUT must be a folder every node sees."),
+                ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --ray).")) -> None:
     """Train every model of a new plant (renders, detector, thresholds, verifier, mask net, PoseNet),
     evaluate Table I and write the model folder; a re-run resumes."""
     from .progress import RichFitProgress, stage_table
     from .run import fit
 
     cfg = load_config(config, hours, device, seed)
+    if ray_address and not ray:
+        raise FlopeError("--ray-address: needs --ray")
+    runner = None
+    if ray:
+        from .._optional import require
+        from ..cluster import RayOptions, RayRunner
+
+        require("ray", "ray")
+        runner = RayRunner(RayOptions(address=ray_address))
     with RichFitProgress(console) as progress:
         report = fit(scene, out, cfg, test_scene=test_scene, progress=progress, overwrite=overwrite,
-                     command=command_line())
+                     command=command_line(), render_runner=runner)
     Console().print(stage_table(report))
     typer.echo(f"wrote {report['models_json']} (use it with --models {report['out']})")

@@ -92,24 +92,28 @@ def size_sets(cfg: RenderSetsConfig, seconds_s: float, per_view_s: float, fixed_
 
 
 def run_render_stage(state, scene: Path, test_scene: Optional[Path], config: FitConfig, planned_s: float,
-                     progress: FitProgress) -> tuple[list[Path], dict]:
-    """Render the sets (see the module doc); returns (the files to record, the stage's result)."""
+                     progress: FitProgress, runner=None) -> tuple[list[Path], dict]:
+    """Render the sets (see the module doc); returns (the files to record, the stage's result).
+    ``runner``: :func:`flope.dataset.render_dataset`'s view runner (None: this machine's worker
+    processes; a :class:`flope.cluster.RayRunner`: Ray tasks, its task slots counted as workers
+    when the probe's rate is measured)."""
     rc = config.render
     workers = render_workers(rc)
+    slots = runner.slots() if runner is not None and hasattr(runner, "slots") else workers
     t0 = time.perf_counter()
     rec = state.record("render")
     plan = rec.get("plan")
     if plan is None:
         probe = set_folder(state.work, "probe")
         pcfg = training_render_config(rc.probe_views, rc.train_seed, rc.width, rc.height, workers)
-        render_dataset(scene, probe, pcfg, progress=progress.counter("render probe (seconds per view)"))
-        per_view, fixed = probe_rate(probe, time.perf_counter() - t0, workers)
+        render_dataset(scene, probe, pcfg, progress=progress.counter("render probe (seconds per view)"), runner=runner)
+        per_view, fixed = probe_rate(probe, time.perf_counter() - t0, slots)
         left = planned_s - (time.perf_counter() - t0)
         plan = {"views": size_sets(rc, left, per_view, fixed, test_scene is not None),
                 "seconds_per_view": round(per_view, 4), "fixed_seconds_per_render": round(fixed, 2),
-                "workers": workers}
+                "workers": slots}
         state.set_plan("render", plan)
-        progress.log(f"render: {per_view:.2f} s per view ({workers} worker(s)); views " +
+        progress.log(f"render: {per_view:.2f} s per view ({slots} worker(s)); views " +
                      ", ".join(f"{k} {v}" for k, v in plan["views"].items()))
     seeds = {"train": rc.train_seed, "val": rc.val_seed, "test": rc.test_seed, "test_scene": rc.test_seed}
     outputs, summaries = [], {}
@@ -118,7 +122,7 @@ def run_render_stage(state, scene: Path, test_scene: Optional[Path], config: Fit
         rcfg = make(views, seeds[name], rc.width, rc.height, workers)
         root = set_folder(state.work, name)
         s = render_dataset(test_scene if name == "test_scene" else scene, root, rcfg,
-                           progress=progress.counter(f"render {name} ({views} views)"))
+                           progress=progress.counter(f"render {name} ({views} views)"), runner=runner)
         summaries[name] = {"views": views, "seed": seeds[name], "rendered": s["rendered"], "reused": s["reused"],
                            "flowers_labelled": s["flowers_labelled"], "seconds": round(s["seconds"], 1)}
         outputs += [root / "flope_dataset.json", root / "synth" / "000000" / "scene_gt.json"]

@@ -53,6 +53,7 @@ class FitRun:
     threads: int
     command: str
     progress: FitProgress
+    render_runner: Optional[object] = None  # flope.dataset.render_job.ViewRunner (None: this machine)
 
 
 def resolve_device(device: str) -> str:
@@ -86,7 +87,8 @@ def fit_args(scene: Path, test_scene: Optional[Path], config: FitConfig) -> dict
 
 
 def run_render(run: FitRun, planned_s: float):
-    outputs, result = run_render_stage(run.state, run.scene, run.test_scene, run.config, planned_s, run.progress)
+    outputs, result = run_render_stage(run.state, run.scene, run.test_scene, run.config, planned_s, run.progress,
+                                       runner=run.render_runner)
     key = (" / ".join(f"{k} {s['views']}" for k, s in result["sets"].items())
            + f" views, {result['seconds_per_view']:.2f} s per view")
     return outputs, result, key
@@ -97,11 +99,14 @@ _RUNNERS = {"render": run_render, "detector": run_detector, "tune": run_tune, "v
 
 
 def fit(scene: str | Path, out: str | Path, config: Optional[FitConfig] = None, test_scene: str | Path | None = None,
-        progress: Optional[FitProgress] = None, overwrite: bool = False, command: Optional[str] = None) -> dict:
+        progress: Optional[FitProgress] = None, overwrite: bool = False, command: Optional[str] = None,
+        render_runner=None) -> dict:
     """Train every model of the plant in the scene folder ``scene`` into the model folder ``out``
     (see the module doc). Returns the report: ``out``, ``models_json``, ``budget_s``, ``seconds``
     and per stage ``name``, ``planned_s``, ``seconds``, ``skipped`` (finished by an earlier run)
-    and ``key`` (its key figure); ``metrics`` as in models.json."""
+    and ``key`` (its key figure); ``metrics`` as in models.json. ``render_runner``: how the render
+    stage runs its views (:func:`flope.dataset.render_dataset`'s ``runner``, e.g. a
+    :class:`flope.cluster.RayRunner`); the renders are the same either way."""
     config = config or FitConfig()
     config.validate()
     progress = progress or FitProgress()
@@ -112,7 +117,7 @@ def fit(scene: str | Path, out: str | Path, config: Optional[FitConfig] = None, 
     threads = config.threads or max(1, min(8, os.cpu_count() or 1))
     command = command or f"flope.fit.fit({str(scene)!r}, {str(out)!r})"
     state = FitState.open(out, fit_args(scene, test_scene, config), command, overwrite=overwrite)
-    run = FitRun(state, scene, test_scene, config, device, threads, command, progress)
+    run = FitRun(state, scene, test_scene, config, device, threads, command, progress, render_runner)
     total_s = config.hours * 3600.0
     shares = config.budget.shares()
     rows, resuming = [], True
