@@ -108,18 +108,25 @@ def render_shard(scene, cfg: RenderConfig, views: list, root: str | None, dest_u
         parts = render_views(vr, views)
         return [parts[i] for i, _ in views]
     dest = parse_output(dest_uri)
-    with tempfile.TemporaryDirectory(prefix="flope-ray-view-") as tmp:
-        stage = Path(tmp)
+    vr = _RENDERER.get(key)
+    if vr is None or vr.root.parent.name != "flope-ray-stage":  # a staging folder per worker process
+        stage = Path(tempfile.mkdtemp(prefix="flope-ray-view-")) / "flope-ray-stage" / "dataset"
+        stage.mkdir(parents=True)
+        import atexit
+        import shutil
+
+        atexit.register(shutil.rmtree, stage.parents[1], True)
         vr = _renderer(key, scene, cfg, stage)
+    stage = vr.root
 
-        def upload(part: dict) -> None:
-            rels = list(part["files"]) + [f"{PARTS}/{part['im_id']:06d}.json"]
-            for rel in rels:  # the part file last: it marks the view finished
-                dest.upload(stage / rel, rel)
-                (stage / rel).unlink()
+    def upload(part: dict) -> None:
+        rels = list(part["files"]) + [f"{PARTS}/{part['im_id']:06d}.json"]
+        for rel in rels:  # the part file last: it marks the view finished
+            dest.upload(stage / rel, rel)
+            (stage / rel).unlink()
 
-        parts = render_views(vr, views, on_done=upload)
-        return [parts[i] for i, _ in views]
+    parts = render_views(vr, views, on_done=upload)
+    return [parts[i] for i, _ in views]
 
 
 # ----------------------------------------------------------------------------- the driver
