@@ -98,6 +98,8 @@ def cluster():
         _, alive = psutil.wait_procs(procs, timeout=4)
         for p in alive:
             p.kill()
+        psutil.wait_procs(alive, timeout=4)
+        __import__("shutil").rmtree(temp_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
