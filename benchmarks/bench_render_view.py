@@ -20,6 +20,7 @@ them alike); the table shows the median over rounds of the per-round means.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import tempfile
@@ -133,16 +134,20 @@ def main() -> None:
         rounds = []
         for _ in range(args.rounds):
             r: dict[str, float] = {}
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for T in poses:
                 rasterize(vr.prepared, vr.cam, T)
             r["rasterize"] = (time.perf_counter() - t0) / args.views
+            r["cpu rasterize"] = (time.process_time() - c0) / args.views
+            c0 = time.process_time()
             old = [_old_view(vr, i, T, tmp / "before") for i, T in enumerate(poses)]
+            r["cpu before"] = (time.process_time() - c0) / args.views
             for k in old[0]:
                 r[f"before {k}"] = statistics.fmean(o[k] for o in old)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             parts = render_views(vr, list(enumerate(poses)))
             r["after whole view"] = (time.perf_counter() - t0) / args.views
+            r["cpu after"] = (time.process_time() - c0) / args.views
             st = [parts[i]["time_stages_s"] for i in range(args.views)]
             r["after render (incl. flower counts)"] = statistics.fmean(s["render"] for s in st)
             r["after labels"] = statistics.fmean(s["labels"] for s in st)
@@ -162,8 +167,12 @@ def main() -> None:
         for k in [k for k in med if k.startswith("after")]:
             print(f"{k:<40} {med[k] * 1000:>9.1f}")
         print(f"{'after flower counts (inside render)':<40} {statistics.median(alone) * 1000:>9.1f}")
-        print(f"whole view / rasterize: before {med['before whole view'] / ras:.2f}x, "
+        print(f"whole view / rasterize (wall): before {med['before whole view'] / ras:.2f}x, "
               f"after {med['after whole view'] / ras:.2f}x")
+        cr = med["cpu rasterize"]
+        print(f"CPU seconds per view (all threads): rasterize {cr:.3f}, before {med['cpu before']:.3f} "
+              f"({med['cpu before'] / cr:.2f}x), after {med['cpu after']:.3f} ({med['cpu after'] / cr:.2f}x)")
+        print(f"load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -408,34 +408,11 @@ def blend_kernel(tile_order, tile_start, tile_gauss, packed, params, fids, width
                 out_id[y0 + r, x0 + cc] = fids[gm] if km >= 0 else -1
 
 
-@njit(parallel=True, cache=True)
-def flower_lists_kernel(tile_start, tile_gauss, fids, ftile_start, fk, ffid, count_only):
-    """The flower intersections of every tile, in the tile's depth order: ``fk`` their
-    intersection indices (into ``tile_gauss`` / ``packed``), ``ffid`` their flower ids,
-    ``ftile_start`` the per-tile offsets. ``count_only``: fill only ``ftile_start[1:]`` with
-    the per-tile counts (the caller sizes ``fk`` / ``ffid`` from their sum)."""
-    nt = tile_start.size - 1
-    if count_only:
-        for t in prange(nt):
-            n = 0
-            for k in range(tile_start[t], tile_start[t + 1]):
-                if fids[tile_gauss[k]] >= 0:
-                    n += 1
-            ftile_start[t + 1] = n
-        return
-    for t in prange(nt):
-        j = ftile_start[t]
-        for k in range(tile_start[t], tile_start[t + 1]):
-            f = fids[tile_gauss[k]]
-            if f >= 0:
-                fk[j] = k
-                ffid[j] = f
-                j += 1
-
-
 @njit(parallel=True, fastmath=True, cache=True)
 def alone_count_kernel(ftiles, ftile_start, fk, ffid, packed, width, height, tile, ntx, counts):
-    """Per tile of ``ftiles`` and per flower with Gaussians in it: the number of the tile's
+    """``fk``: the flower intersections of every tile in the tile's depth order (indices into
+    ``packed``), ``ffid`` their flower ids, ``ftile_start`` per-tile offsets into both.
+    Per tile of ``ftiles`` and per flower with Gaussians in it: the number of the tile's
     pixels whose median Gaussian is that flower's when the flower's Gaussians are rendered
     ALONE (nothing else in the scene), i.e. where its own accumulated opacity first reaches
     0.5 -- exactly the pixels of that flower in ``blend_kernel``'s id map of a render of the
@@ -467,6 +444,8 @@ def alone_count_kernel(ftiles, ftile_start, fk, ffid, packed, width, height, til
         handled = np.zeros(e - s, np.bool_)
         T = np.empty((tile, tile), np.float32)
         MED = np.empty((tile, tile), np.bool_)
+        NDL = np.empty(tile, np.float32)  # per lane: pixels terminated
+        nvalid = np.float32(nrows * ncols)
         for j0 in range(s, e):
             counts[j0] = 0
             if handled[j0 - s]:
@@ -474,10 +453,14 @@ def alone_count_kernel(ftiles, ftile_start, fk, ffid, packed, width, height, til
             f = ffid[j0]
             T[:, :] = one
             MED[:, :] = False
+            NDL[:] = zero
+            saturated = False
             for j in range(j0, e):
                 if ffid[j] != f:
                     continue
                 handled[j - s] = True
+                if saturated:  # every pixel of the tile terminated: the rest change nothing
+                    continue
                 k = fk[j]
                 mx = packed[k, P_MX]
                 my = packed[k, P_MY]
@@ -506,6 +489,7 @@ def alone_count_kernel(ftiles, ftile_start, fk, ffid, packed, width, height, til
                             med = contrib & (Ti > half) & (tT <= half)
                             MED[r, lane] = True if med else MED[r, lane]
                             newdone = ok & (contrib ^ True) & (Ti > zero)
+                            NDL[lane] += np.float32(newdone)
                             T[r, lane] = tT if contrib else (-Ti if newdone else Ti)
                     else:
                         for lane in range(tile):
@@ -519,7 +503,13 @@ def alone_count_kernel(ftiles, ftile_start, fk, ffid, packed, width, height, til
                             med = contrib & (Ti > half) & (tT <= half)
                             MED[r, lane] = True if med else MED[r, lane]
                             newdone = ok & (contrib ^ True) & (Ti > zero)
+                            NDL[lane] += np.float32(newdone)
                             T[r, lane] = tT if contrib else (-Ti if newdone else Ti)
+                ndone = zero
+                for lane in range(ncols):  # lanes >= ncols lie outside the image
+                    ndone += NDL[lane]
+                if ndone >= nvalid:
+                    saturated = True
             n = 0
             for r in range(nrows):
                 for cc in range(ncols):

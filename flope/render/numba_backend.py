@@ -120,21 +120,15 @@ def alone_pixel_counts(tile_start, tile_gauss, packed, fids, camera: PinholeCame
     """``{flower id: pixel count of that flower rendered alone}`` for every flower with a
     Gaussian in some tile, from the view's own projection and tile lists (no second render):
     per tile, each flower's Gaussians (already depth sorted) are composited on their own."""
-    n_t = tile_start.size - 1
-    ftile_start = np.zeros(n_t + 1, np.int64)
-    none = np.empty(0, np.int64)
-    K.flower_lists_kernel(tile_start, tile_gauss, fids, ftile_start, none, none.astype(np.int32), True)
-    np.cumsum(ftile_start, out=ftile_start)
-    m = int(ftile_start[-1])
-    if m == 0:
+    fk = np.flatnonzero(fids[tile_gauss] >= 0)  # tile order, depth order within a tile
+    if fk.size == 0:
         return {}
-    fk = np.empty(m, np.int64)
-    ffid = np.empty(m, np.int32)
-    K.flower_lists_kernel(tile_start, tile_gauss, fids, ftile_start, fk, ffid, False)
+    ffid = fids[tile_gauss[fk]]
+    ftile_start = np.searchsorted(fk, tile_start).astype(np.int64)
     work = np.diff(ftile_start)
     ftiles = np.flatnonzero(work).astype(np.int32)
     ftiles = ftiles[np.argsort(-work[ftiles], kind="stable")]  # heaviest first
-    counts = np.zeros(m, np.int64)
+    counts = np.zeros(fk.size, np.int64)
     args = (ftiles, ftile_start, fk, ffid, packed, camera.width, camera.height, tile_size, ntx, counts)
     if _chunksize is not None:
         with _chunksize(1):
