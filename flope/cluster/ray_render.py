@@ -89,7 +89,7 @@ _RENDERER: dict[str, ViewRenderer] = {}  # per worker process: the last job's re
 
 def _renderer(key: str, scene, cfg: RenderConfig, root: Path) -> ViewRenderer:
     vr = _RENDERER.get(key)
-    if vr is None or vr.root != root:
+    if vr is None:
         _RENDERER.clear()
         vr = _RENDERER[key] = ViewRenderer(scene, cfg, root)
     return vr
@@ -105,28 +105,23 @@ def render_shard(scene, cfg: RenderConfig, views: list, root: str | None, dest_u
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     if dest_uri is None:
         vr = _renderer(key, scene, cfg, Path(root))
+        vr.root = Path(root)
         parts = render_views(vr, views)
         return [parts[i] for i, _ in views]
     dest = parse_output(dest_uri)
-    vr = _RENDERER.get(key)
-    if vr is None or vr.root.parent.name != "flope-ray-stage":  # a staging folder per worker process
-        stage = Path(tempfile.mkdtemp(prefix="flope-ray-view-")) / "flope-ray-stage" / "dataset"
-        stage.mkdir(parents=True)
-        import atexit
-        import shutil
-
-        atexit.register(shutil.rmtree, stage.parents[1], True)
+    with tempfile.TemporaryDirectory(prefix="flope-ray-view-") as tmp:
+        stage = Path(tmp)
         vr = _renderer(key, scene, cfg, stage)
-    stage = vr.root
+        vr.root = stage  # the worker's renderer (prepared scene) kept, this task's staging folder
 
-    def upload(part: dict) -> None:
-        rels = list(part["files"]) + [f"{PARTS}/{part['im_id']:06d}.json"]
-        for rel in rels:  # the part file last: it marks the view finished
-            dest.upload(stage / rel, rel)
-            (stage / rel).unlink()
+        def upload(part: dict) -> None:
+            rels = list(part["files"]) + [f"{PARTS}/{part['im_id']:06d}.json"]
+            for rel in rels:  # the part file last: it marks the view finished
+                dest.upload(stage / rel, rel)
+                (stage / rel).unlink()
 
-    parts = render_views(vr, views, on_done=upload)
-    return [parts[i] for i, _ in views]
+        parts = render_views(vr, views, on_done=upload)
+        return [parts[i] for i, _ in views]
 
 
 # ----------------------------------------------------------------------------- the driver
