@@ -1,0 +1,1 @@
+"""Scene reconstruction: 3D Gaussian Splatting trained from posed images (:mod:`.train`)."""
