@@ -477,7 +477,7 @@ def _train(images, cameras, world_from_camera, init_xyz, init_rgb, cfg: TrainCon
         if it % cfg.checkpoint_every == 0 or it == cfg.iterations:
             _save_checkpoint(out_dir, it, params, opt, stats, len(views))
         if progress is not None and (it % cfg.log_every == 0 or test_p is not None or it == cfg.iterations
-                                     or densified):
+                                     or densified or it % cfg.checkpoint_every == 0):
             el = time.perf_counter() - t0
             eta = el / (it - start) * (cfg.iterations - it)
             mse = float(((out["rgb"].detach().clamp(0, 1) - gt) ** 2).mean())
