@@ -7,7 +7,9 @@ time per view vs the pure-PyTorch dense reference (flope.render.grad.dense), and
 Scene: flope.testing.render.plant_like_cloud (small flat Gaussians on leaf patches + big soft
 background ones), viewed by flope.testing.render.plant_view. The dense reference visits every
 Gaussian at every pixel in a Python loop over Gaussians (autograd does its backward); it runs
-only for N <= --ref-max. Times are the minimum over repeats, wall clock, all threads.
+only for N <= --ref-max. Times are the minimum over repeats, wall clock; PyTorch on
+--torch-threads threads, numba on all of its threads (workqueue layer, see
+flope.reconstruct.train.prefer_passive_threads).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def _run(p, cam, T, dense: bool):
     t3 = time.perf_counter()
     for v in p.values():
         v.grad = None
-    return t1 - t0, t2 - t1, t3 - t2, float(loss)
+    return t1 - t0, t2 - t1, t3 - t2, float(loss.detach())
 
 
 def main(argv=None) -> int:
@@ -57,7 +59,12 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--ref-max", type=int, default=2000, help="largest N the dense reference runs for")
+    ap.add_argument("--torch-threads", type=int, default=1,
+                    help="PyTorch threads (1, as flope.reconstruct.train uses on the CPU)")
     args = ap.parse_args(argv)
+    from flope.reconstruct.train import prefer_passive_threads
+    prefer_passive_threads()
+    torch.set_num_threads(args.torch_threads)
     sizes = [500, 2000] if args.quick else [500, 2000, 20_000, 100_000]
     resolutions = [(320, 180)] if args.quick else [(320, 180), (640, 360)]
     import numba

@@ -122,6 +122,15 @@ def test_bad_inputs_are_named(scene, tmp_path):
         train_gaussians(images, cams, poses, xyz, rgb, _cfg(), tmp_path, test_ids=[12])
     with pytest.raises(FlopeError, match="resolution_scale"):
         train_gaussians(images, cams, poses, xyz, rgb, _cfg(resolution_scale=0.0), tmp_path)
+    # a checkpoint that lacks a tensor is refused, naming the file and the tensor
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    torch.save({"iteration": torch.tensor(5), "n_views": torch.tensor(12)}, bad / "checkpoint.pt")
+    with pytest.raises(FormatError, match=r"checkpoint\.pt: param\.means"):
+        train_gaussians(images, cams, poses, xyz, rgb, _cfg(), bad)
+    (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(FormatError, match="checkpoint.pt: checkpoint"):
+        train_gaussians(images, cams, poses, xyz, rgb, _cfg(), bad)
 
 
 def test_depth_loss_pulls_expected_depth(scene, tmp_path):

@@ -86,7 +86,7 @@ def densify_and_prune(params: dict, optimizer, stats: DensifyStats, *, grad_thre
         n_add = int(clone.sum() + split.sum())
         if n_add > room:
             score = torch.where(cand, avg, torch.full_like(avg, -1.0))
-            top = torch.topk(score, room).indices if room > 0 else torch.zeros(0, dtype=torch.long)
+            top = torch.topk(score, room).indices if room > 0 else torch.zeros(0, dtype=torch.long, device=avg.device)
             sel = torch.zeros_like(cand)
             sel[top] = True
             clone &= sel
@@ -97,8 +97,8 @@ def densify_and_prune(params: dict, optimizer, stats: DensifyStats, *, grad_thre
         if si.numel():
             s = params["log_scales"].detach()[si].exp().repeat(2, 1)
             R = quat_to_rotmat(params["quats"].detach()[si]).repeat(2, 1, 1)
-            eps = torch.randn(s.shape, generator=generator, dtype=s.dtype) * s
-            xyz = (R @ eps.to(R.device)[..., None])[..., 0] + params["means"].detach()[si].repeat(2, 1)
+            eps = torch.randn(s.shape, generator=generator, dtype=s.dtype).to(s.device) * s
+            xyz = (R @ eps[..., None])[..., 0] + params["means"].detach()[si].repeat(2, 1)
             parts = {"means": xyz, "log_scales": torch.log(s / 1.6)}
             for k in PARAM_NAMES:
                 v = parts.get(k)
@@ -118,7 +118,7 @@ def densify_and_prune(params: dict, optimizer, stats: DensifyStats, *, grad_thre
 
         _edit(optimizer, params, keep, new)
         stats.reset(int(params["means"].shape[0]))
-        return {"cloned": int(clone.sum()), "split": int(split.sum()), "pruned": int((~keep).sum()) - int(split.sum()),
+        return {"cloned": int(clone.sum()), "split": int(split.sum()), "pruned": int((prune & ~split).sum()),
                 "n": int(params["means"].shape[0])}
 
 

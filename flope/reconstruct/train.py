@@ -318,8 +318,13 @@ def _load_checkpoint(path: Path, n_views: int, device):
         raise FormatError(path, "n_views", f"checkpoint was trained on {int(d['n_views'])} views, now {n_views}")
     n = d["param.means"].shape[0]
     for k in PARAM_NAMES:
-        if d[f"param.{k}"].shape[0] != n or not torch.isfinite(d[f"param.{k}"]).all():
+        v = d[f"param.{k}"]
+        if v.shape[0] != n or not torch.isfinite(v).all():
             raise FormatError(path, f"param.{k}", f"expected {n} finite rows")
+        for m in ("exp_avg", "exp_avg_sq"):
+            a = d.get(f"adam.{k}.{m}")
+            if a is not None and (not isinstance(a, torch.Tensor) or a.shape != v.shape):
+                raise FormatError(path, f"adam.{k}.{m}", f"expected shape {tuple(v.shape)}")
     return d
 
 
