@@ -9,14 +9,14 @@ from typing import Callable
 
 from ..errors import FlopeError
 from ..io_utils import write_json_atomic
-from ..refine.map import FlowerMap, MapConfig
+from ..refine.map import FlowerMap
 from ..refine.simulated import OracleNoiseConfig, OracleNoisyEstimator
 from ..robots import SimWorld, WorldConfig, make_robot
 from ..scene import load_scene
 from ..scene.scene import Scene
 from .config import CommanderConfig, FaultConfig
 from .planning import reachable_flowers
-from .run import Commander
+from .run import Commander, commander_map_config
 from .runlog import RunLog
 from .table import aggregate, run_metrics
 
@@ -35,7 +35,7 @@ def open_map(map_path: Path | None) -> tuple[FlowerMap, int]:
     (:meth:`FlowerMap.load`, a FormatError naming the field otherwise), autosaving back to it.
     A resumed map's clock is moved so that its last update is at the new run's t = 0."""
     if map_path is None or not Path(map_path).exists():
-        return FlowerMap(MapConfig(), autosave_path=map_path), 0
+        return FlowerMap(commander_map_config(), autosave_path=map_path), 0
     fmap = FlowerMap.load(map_path)
     shift = fmap.t
     for tr in fmap.tracks.values():

@@ -56,6 +56,14 @@ from .search import CoverageGrid, make_search
 from .states import ArmStateMachine, State
 
 
+def commander_map_config() -> MapConfig:
+    """The Commander's map: one facing filter over all views (``depth_facing_min_updates=0``).
+    The depth-only facing filter that ``flope estimate``'s sweeps gain from (held-out sweep:
+    facing error 7.8° -> 2.5° mean) did not help the closed loop: UR5 runs of seeds 0 and 1,
+    success 100 % -> 94.4 % (one occluded flower finished blind 5 mm off)."""
+    return MapConfig(depth_facing_min_updates=0)
+
+
 @dataclass
 class ArmCtx:
     """One arm's state in the loop."""
@@ -89,7 +97,7 @@ class Commander:
         self.cfg.validate()
         self.rng = np.random.default_rng(seed)
         self.source = source if source is not None else OracleNoisyEstimator(OracleNoiseConfig(), seed=seed)
-        self.map = fmap or FlowerMap(MapConfig())
+        self.map = fmap or FlowerMap(commander_map_config())
         self.ctx = [ArmCtx(a, ArmStateMachine(a.name)) for a in arms]
         lo, hi = world.scene.bounds(plant_only=True)
         lo = np.maximum(lo, [-0.45, -0.45, 0.25])  # the foliage above the pot

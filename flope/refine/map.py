@@ -163,7 +163,10 @@ class FlowerTrack:
 
     @property
     def sigma_r_rad(self) -> float:
-        return self.facing_filter.sigma_rad
+        """The facing's 1-sigma of the all-views filter: the readiness and confidence measures
+        stay those of every view (the depth-only filter's is smaller than a sweep's many
+        PoseNet views justify for the position the same views give)."""
+        return self.rot.sigma_rad
 
     def visibility_toward(self, view_dir: np.ndarray, cone_deg: float = 20.0) -> float:
         """Mean share of the flower that this track's views from within ``cone_deg`` of
@@ -311,7 +314,7 @@ class FlowerMap:
         # facing away from the camera: the estimator is not expected to see it
         cam = np.asarray(world_from_camera)[:3, 3]
         d = cam - tr.pos.x
-        if np.dot(d / np.linalg.norm(d), tr.facing_world) < -0.2:
+        if np.dot(d / np.linalg.norm(d), tr.rot.facing) < -0.2:
             return False
         return True
 
@@ -353,7 +356,7 @@ class FlowerMap:
                 R_m = self._meas_cov(m) if near.any() else None
                 for b in np.flatnonzero(near):
                     tr = active[b]
-                    z = self._position(m, tr.facing_world, cam_pos)
+                    z = self._position(m, tr.rot.facing, cam_pos)
                     if np.linalg.norm(z - tr.pos.x) > cfg.max_assoc_dist_m:
                         continue
                     d2 = tr.pos.mahalanobis2(z, R_m)
@@ -402,7 +405,7 @@ class FlowerMap:
                     used_tracks.add(tr.id)
                 continue
             if bool(m.depth_valid):
-                x = self._position(m, tr.facing_world, cam_pos)
+                x = self._position(m, tr.rot.facing, cam_pos)
                 tr.pos.update(x, self._meas_cov(m))
                 self._note_view(tr, m, view_dir, camera, world_from_camera, x)
             tr.rot.update(np.asarray(m.R_world_flower, float), float(m.rot_sigma_rad))
@@ -461,7 +464,7 @@ class FlowerMap:
         """A depth-valid view of ``tr`` (its point: ``position``, range bias corrected):
         its visible share goes to ``seen_from`` (with the view direction) and, when at least
         ``clean_min_visible_fraction``, the view updates ``clean``."""
-        vis = self.visible_fraction(m, tr.facing_world, camera, world_from_camera)
+        vis = self.visible_fraction(m, tr.rot.facing, camera, world_from_camera)
         if view_dir is not None and np.isfinite(vis):
             tr.seen_from.append([*map(float, view_dir), float(vis)])
             del tr.seen_from[:-64]
