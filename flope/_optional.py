@@ -18,6 +18,7 @@ EXTRA_OF_MODULE = {
     "openvino": "openvino",
     "rosbags": "infer",
     "pyrealsense2": "realsense",
+    "pycolmap": "reconstruct",
 }
 
 

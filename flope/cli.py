@@ -66,6 +66,7 @@ def _mount() -> None:
     from .estimator import cli as estimator_cli
     from .fit import cli as fit_cli
     from .pose import cli as pose_cli
+    from .reconstruct import cli as reconstruct_cli
 
     train_app.command("detector")(detect_cli.train_detector)
     train_app.command("verifier")(detect_cli.train_verifier)
@@ -75,6 +76,7 @@ def _mount() -> None:
     eval_app.command("detector")(detect_cli.eval_detector)
     detect_app.command("teacher-label")(detect_cli.teacher_label)
     app.command("fit")(fit_cli.fit_command)
+    app.command("reconstruct")(reconstruct_cli.reconstruct_command)
     app.command("annotate")(annotate_cli.annotate)
     app.command("estimate")(estimate_cli.estimate)
     app.command("pollinate")(commander_cli.pollinate)

@@ -20,6 +20,7 @@ from .rotations import (
     swing_twist,
     unitquat_wxyz_to_rotmat,
 )
+from .alignment import pose_errors_after_alignment, transform_poses, umeyama_similarity
 from .camera import REF_HEIGHT_PX, REF_WIDTH_PX, PinholeCamera, d405_color_camera
 from .sh_rotation import rotate_sh, sh_band_rotation, sh_rotation_matrices
 from .triangulation import reprojection_errors_px, triangulate_points
@@ -52,4 +53,7 @@ __all__ = [
     "sh_rotation_matrices",
     "reprojection_errors_px",
     "triangulate_points",
+    "umeyama_similarity",
+    "transform_poses",
+    "pose_errors_after_alignment",
 ]
