@@ -37,10 +37,10 @@ class RichFitProgress(FitProgress):
     """One rich ``Progress`` on ``console``: a line for the fit (stage i/n, elapsed, overall ETA by
     the budget) and a line for the current step. Use as a context manager."""
 
-    def __init__(self, console):
+    def __init__(self, console, label: str = "fit"):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        self.console = console
+        self.console, self.label = console, label
         self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                             TimeElapsedColumn(), TextColumn("{task.fields[eta]}"), console=console)
         self._fit = None
@@ -59,7 +59,7 @@ class RichFitProgress(FitProgress):
         if self._fit is not None:
             return
         self.bar.__enter__()
-        self._fit = self.bar.add_task("fit", total=1, eta="")
+        self._fit = self.bar.add_task(self.label, total=1, eta="")
         self._thread = threading.Thread(target=self._tick_time, name="flope-fit-progress", daemon=True)
         self._thread.start()
 
@@ -102,7 +102,7 @@ class RichFitProgress(FitProgress):
     def stage_started(self, name, index, count, planned_s, eta_s):
         self._start()
         self._eta_end = time.monotonic() + eta_s
-        self.bar.update(self._fit, description=f"fit {index + 1}/{count}: {name}", total=count, completed=index,
+        self.bar.update(self._fit, description=f"{self.label} {index + 1}/{count}: {name}", total=count, completed=index,
                         eta=self._eta_text())
         self._new_step(name, 1)
 

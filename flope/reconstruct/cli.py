@@ -65,7 +65,7 @@ def reconstruct_command(
                             intrinsics=intrinsics, poses_file=None if poses_file is None else str(poses_file),
                             images=None if images is None else str(images), video_frames=video_frames,
                             depth_scale=depth_scale)
-    with RichFitProgress(console) as progress:
+    with RichFitProgress(console, label="reconstruct") as progress:
         stages = reconstruct(capture, out, cfg, until=until, overwrite=overwrite, progress=progress,
                              command=command_line())
     t = Table(title=f"flope reconstruct -> {out}")

@@ -322,7 +322,7 @@ def _from_images(folder: Path) -> Capture:
     return cap
 
 
-def _detect(path: Path, images: Path | None, source_options: dict) -> Capture:
+def _detect(path: Path, images: Path | None, video_frames: int, source_options: dict) -> Capture:
     from ..dataset.bop import is_flope_dataset
     from ..sources.bags import is_bag
     from ..sources.folders import detect_layout
@@ -332,7 +332,7 @@ def _detect(path: Path, images: Path | None, source_options: dict) -> Capture:
                          "an RGB-D folder or bag, a transforms.json or a COLMAP model)")
     if path.is_file():
         if path.suffix.lower() in VIDEO_SUFFIXES:
-            frames, idx = select_video_frames(path, source_options.pop("video_frames", 150))
+            frames, idx = select_video_frames(path, video_frames)
             cap = Capture(path, "video", [f"{i:06d}.png" for i in idx], frames)
             cap.notes.append(f"video: {len(frames)} frames picked by sharpness and spacing")
             return cap
@@ -366,8 +366,7 @@ def load_capture(path: str | Path, *, intrinsics=None, poses: str | Path | None 
     :func:`flope.sources.open_source` (``depth_scale``, ``layout``, topics, ...)."""
     path = Path(path)
     opts = {k: v for k, v in source_options.items() if v is not None}
-    opts["video_frames"] = video_frames
-    cap = _detect(path, None if images is None else Path(images), opts)
+    cap = _detect(path, None if images is None else Path(images), video_frames, opts)
     if intrinsics is not None:
         from ..sources.intrinsics import as_intrinsics
 

@@ -148,21 +148,50 @@ def _stage_init(cap: Capture, cfg: ReconstructConfig, work: Path) -> tuple[list[
     return [save_points(work / "init.npz", xyz, rgb)], info
 
 
-def _train_config(train_mod, seconds: float, cfg: ReconstructConfig):
-    tc = train_mod.TrainConfig()
-    names = {f for f in getattr(tc, "__dataclass_fields__", {})}
-    changes = {}
-    for key in ("max_seconds", "seconds", "time_budget_s", "budget_s"):
-        if key in names:
-            changes[key] = float(seconds)
-    if "device" in names:
-        changes["device"] = cfg.device
-    if "seed" in names:
-        changes["seed"] = cfg.seed
-    return replace(tc, **changes) if changes else tc
+CALIBRATION_ITERATIONS = 30
 
 
-def _stage_train(cap: Capture, cfg: ReconstructConfig, work: Path, seconds: float, progress: FitProgress) -> tuple[list[Path], dict]:
+def _train_config(train_mod, cfg: ReconstructConfig, iterations: int | None = None):
+    """The training's config: the device and seed of ``cfg``; with ``iterations`` the schedule
+    (densification, opacity resets, SH degree steps) scaled from the default's to that many."""
+    base = train_mod.TrainConfig()
+    changes = {"device": cfg.device, "seed": cfg.seed}
+    if iterations is not None:
+        f = iterations / base.iterations
+        changes.update(iterations=int(iterations),
+                       densify_from=max(1, int(base.densify_from * f)), densify_until=max(2, int(base.densify_until * f)),
+                       densify_every=max(1, int(base.densify_every * min(1.0, f))),
+                       opacity_reset_every=max(1, int(base.opacity_reset_every * f)),
+                       sh_increase_every=max(1, int(base.sh_increase_every * f)))
+    return replace(base, **changes)
+
+
+def _iterations_for(train_mod, args: tuple, cfg: ReconstructConfig, work: Path, seconds: float) -> tuple[int, float]:
+    """Iterations that fit ``seconds``: a short calibration run measures the seconds per
+    iteration (after its first, which compiles); the default schedule's count at most."""
+    import shutil
+
+    calib = work / "train_calibration"
+    if calib.exists():
+        shutil.rmtree(calib)
+    marks = {}
+
+    def seen(p):
+        marks[int(p.iteration)] = float(p.elapsed_s)
+
+    tc = replace(_train_config(train_mod, cfg, CALIBRATION_ITERATIONS), log_every=1, eval_every=10 ** 9,
+                 checkpoint_every=10 ** 9, densify_from=10 ** 6, densify_until=10 ** 6 + 1)
+    train_mod.train_gaussians(*args, tc, calib, progress=seen)
+    shutil.rmtree(calib, ignore_errors=True)
+    first, last = min(marks), max(marks)
+    per_it = (marks[last] - marks[first]) / max(1, last - first)
+    # densification multiplies the Gaussians (and the time per iteration) about 3x on average
+    n = int(seconds / max(3.0 * per_it, 1e-6))
+    return max(100, min(train_mod.TrainConfig().iterations, n)), per_it
+
+
+def _stage_train(cap: Capture, cfg: ReconstructConfig, state: ReconstructState, seconds: float,
+                 progress: FitProgress) -> tuple[list[Path], dict]:
     from ..geometry import PinholeCamera
     from ..scene.gaussians import write_ply
 
@@ -173,6 +202,7 @@ def _stage_train(cap: Capture, cfg: ReconstructConfig, work: Path, seconds: floa
             raise
         raise FlopeError("the train stage needs flope.reconstruct.train (3DGS training), which this install lacks; "
                          "the sfm, align and init results are kept in OUT/work (re-run to resume)") from None
+    work = state.work
     model = SparseModel.load(work / "sparse.npz")
     al = _read_alignment(work)
     poses = [np.asarray(T) for T in al["world_from_camera"]]
@@ -183,14 +213,29 @@ def _stage_train(cap: Capture, cfg: ReconstructConfig, work: Path, seconds: floa
     depths = [cap.depths[i] for i in idx] if cap.depths is not None else None
     xyz, rgb = load_points(work / "init.npz")
     held = test_ids(len(idx), cfg.test_every)
-    tick = progress.counter("train")
     t0 = time.perf_counter()
-    cloud = train_mod.train_gaussians(images, cams, poses, xyz, rgb, _train_config(train_mod, seconds, cfg),
-                                      work / "train", progress=tick, test_ids=tuple(held), depths=depths)
+    plan = state.record("train").get("plan")
+    if plan is None:
+        iterations, per_it = _iterations_for(train_mod, (images, cams, poses, xyz, rgb), cfg, work, seconds)
+        state.set_plan("train", {"iterations": iterations, "seconds_per_iteration_at_start": per_it})
+    else:
+        iterations, per_it = int(plan["iterations"]), float(plan["seconds_per_iteration_at_start"])
+    progress.log(f"  training: {iterations} iterations ({per_it * 1000:.0f} ms each at the start) in about "
+                 f"{seconds / 60:.0f} min")
+    tick = progress.counter("train")
+    last = {}
+
+    def report(p):
+        last.update(iteration=p.iteration, gaussians=p.n_gaussians, test_psnr=p.test_psnr or last.get("test_psnr"))
+        tick(int(p.iteration), int(p.iterations))
+
+    cloud = train_mod.train_gaussians(images, cams, poses, xyz, rgb, _train_config(train_mod, cfg, iterations),
+                                      work / "train", progress=report, test_ids=tuple(held), depths=depths)
     path = work / "trained.ply"
     write_ply(path, cloud, include_flower_id=False)
-    return [path], {"gaussians": len(cloud), "test_ids": held, "seconds": time.perf_counter() - t0,
-                    "planned_s": seconds}
+    return [path], {"gaussians": len(cloud), "iterations": iterations, "test_ids": held,
+                    "seconds": time.perf_counter() - t0, "planned_s": seconds,
+                    "seconds_per_iteration_at_start": per_it}
 
 
 def _render(cloud, cam, T, device: str):
@@ -315,7 +360,7 @@ def reconstruct(capture: str | Path, out: str | Path, cfg: ReconstructConfig = R
         if name == "train":
             plan = max(MIN_TRAIN_S, budget - spent - WRITE_RESERVE_S)
         eta = max(0.0, budget - spent)
-        progress.stage_started(name, i + 1, len(STAGES), float(plan), eta)
+        progress.stage_started(name, i, len(STAGES), float(plan), eta)
         state.begin(name, plan)
         t0 = time.perf_counter()
         try:
@@ -326,7 +371,7 @@ def reconstruct(capture: str | Path, out: str | Path, cfg: ReconstructConfig = R
             elif name == "init":
                 outputs, result = _stage_init(cap, cfg, work)
             elif name == "train":
-                outputs, result = _stage_train(cap, cfg, work, float(plan), progress)
+                outputs, result = _stage_train(cap, cfg, state, float(plan), progress)
             else:
                 outputs, result = _stage_write(cap, cfg, state)
         except (FlopeError, KeyboardInterrupt) as e:

@@ -92,8 +92,15 @@ class ReconstructState:
         for k in STAGES[STAGES.index(name) + 1:]:
             self.obj["stages"].pop(k, None)
         old = self.obj["stages"].get(name) or {}
-        self.obj["stages"][name] = {"status": "running", "attempts": int(old.get("attempts", 0)) + 1,
-                                    "planned_s": None if planned_s is None else round(float(planned_s), 1)}
+        rec = {"status": "running", "attempts": int(old.get("attempts", 0)) + 1,
+               "planned_s": None if planned_s is None else round(float(planned_s), 1)}
+        if "plan" in old:  # a training resumes with the schedule it started with
+            rec["plan"] = old["plan"]
+        self.obj["stages"][name] = rec
+        self.save()
+
+    def set_plan(self, name: str, plan: dict) -> None:
+        self.obj["stages"][name]["plan"] = plan
         self.save()
 
     def fail(self, name: str, message: str) -> None:
