@@ -8,8 +8,10 @@ finished (format ``flope.reconstruct/1``).
 
 Written atomically after every change. A stage is finished when its status is ``done`` and its
 outputs still have the hashes it recorded; a re-run skips finished stages and runs the first
-unfinished one and every stage after it. Other arguments are refused unless ``overwrite``
-(which removes what a reconstruction wrote into OUT, nothing else).
+unfinished one and every stage after it. A re-run whose arguments differ only in those of
+later stages (:data:`STAGE_OF_ARG`: the scale, the marker, the init voxel, ...) runs again from
+the first stage they change; other arguments (the capture, the poses, SfM's) are refused unless
+``overwrite`` (which removes what a reconstruction wrote into OUT, nothing else).
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ STATE_FORMAT = "flope.reconstruct/1"
 STATE_JSON = "reconstruct_state.json"
 WORK_DIR = "work"
 STAGES = ("sfm", "align", "init", "train", "write")
+# the first stage each argument changes; any other argument (the capture, SfM's) is "sfm"
+STAGE_OF_ARG = {"scale": "align", "marker_size_m": "align", "marker_dictionary": "align",
+                "voxel_m": "init", "max_init_points": "init", "test_every": "train"}
 OUTPUT_FILES = ("gaussians.ply", "flowers.json", "scene.json", "reconstruct.json", "preview.jpg")
 
 
@@ -52,9 +57,16 @@ class ReconstructState:
             if not isinstance(old.get("args"), dict) or not isinstance(old.get("stages"), dict):
                 raise FormatError(path, "args" if not isinstance(old.get("args"), dict) else "stages", "must be an object")
             diff = [k for k in sorted(set(old["args"]) | set(args)) if old["args"].get(k) != args.get(k)]
-            if not diff:
+            later = [k for k in diff if STAGE_OF_ARG.get(k, "sfm") != "sfm"]
+            if len(later) == len(diff):
+                # arguments of later stages only: those stages run again, the earlier ones stay
                 state = cls(out, old)
                 state.obj["command"] = command
+                state.obj["args"] = args
+                if diff:
+                    first = min(STAGES.index(STAGE_OF_ARG[k]) for k in diff)
+                    for k in STAGES[first:]:
+                        state.obj["stages"].pop(k, None)
                 state.save()
                 return state
             if not overwrite:
