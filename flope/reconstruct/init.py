@@ -51,7 +51,7 @@ def init_points(*, sparse_xyz: np.ndarray | None = None, sparse_rgb: np.ndarray 
     """Initial points (M, 3) and colours (M, 3) in [0, 1]: back-projected depth of ``frames``
     ((rgb_u8, depth_m, K, world_from_camera) each) when given, else the sparse points; points
     farther than ``FAR_OF_CAMERA_DISTANCE`` × ``camera_distance_m`` from ``centre`` dropped,
-    then voxel-subsampled (the voxel doubled until at most ``max_points`` remain)."""
+    then voxel-subsampled (the voxel grown by 25 % steps until at most ``max_points`` remain)."""
     far = FAR_OF_CAMERA_DISTANCE * camera_distance_m
     if frames:
         parts = [backproject_depth(*f, stride=stride, max_depth_m=far) for f in frames]
@@ -70,7 +70,7 @@ def init_points(*, sparse_xyz: np.ndarray | None = None, sparse_rgb: np.ndarray 
     v = voxel_m
     sx, sr = voxel_subsample(xyz, rgb, v)
     while len(sx) > max_points:
-        v *= 2.0
+        v *= 1.25
         sx, sr = voxel_subsample(xyz, rgb, v)
     return sx, np.clip(sr, 0.0, 1.0), {"source": source, "raw_points": int(n_raw), "points": int(len(sx)),
                                        "voxel_m": v}
