@@ -3,5 +3,7 @@ output) -> a metric, z-up flope scene of 3D Gaussians (``flope reconstruct``; do
 
 Stages (:mod:`flope.reconstruct.run`): SfM or known poses (:mod:`~flope.reconstruct.sfm`),
 metric scale and gravity (:mod:`~flope.reconstruct.align`), the initial points
-(:mod:`~flope.reconstruct.init`), 3DGS training, the scene files.
+(:mod:`~flope.reconstruct.init`), 3DGS training (:mod:`~flope.reconstruct.train`, with
+:mod:`~flope.reconstruct.densify`; image metrics in :mod:`~flope.reconstruct.metrics`), the
+scene files.
 """
