@@ -130,3 +130,49 @@ def test_cli_reports_one_line(images_only, tmp_path):
     assert "has no camera poses" in r.output and "--poses sfm" in r.output
     r = CliRunner().invoke(app, ["reconstruct", str(images_only / "images"), str(tmp_path / "o2"), "--poses", "guess"])
     assert r.exit_code == 2 and "--poses: expected known, sfm or auto" in r.output
+
+
+def test_full_run_writes_a_flope_scene(plant, tmp_path):
+    """Every stage on a small flope dataset (16 views at 128x96, 80 iterations on the CPU)."""
+    pytest.importorskip("torch")
+    import cv2
+
+    from flope.dataset import RenderConfig, render_dataset
+    from flope.scene import load_scene
+
+    ds = render_dataset(plant[1], tmp_path / "ds", RenderConfig(views=16, width=128, height=96, seed=5))["out"]
+    cfg = ReconstructConfig(iterations=80, device="cpu", max_init_points=20_000)
+    stages = reconstruct(ds, tmp_path / "out", cfg, progress=Recorder())
+    assert list(stages) == ["sfm", "align", "init", "train", "write"]
+    out = tmp_path / "out"
+    scene = load_scene(out)
+    assert len(scene.gaussians) > 1000 and scene.flowers == [] and scene.meta["units"] == "m"
+    lo, hi = np.array(scene.meta["plant_bounds"])
+    assert np.all(hi > lo)
+    report = json.loads((out / "reconstruct.json").read_text())
+    m = report["metrics"]
+    assert m["test_views"] == 2 and len(m["psnr_db_per_view"]) == 2
+    # the training improved on its start: the initial points rendered from the held-out views
+    from flope.geometry import PinholeCamera
+    from flope.reconstruct.init import load_points
+    from flope.reconstruct.metrics import psnr
+    from flope.reconstruct.train import init_params, to_cloud
+    from flope.render import rasterize
+
+    xyz, rgb = load_points(out / "work" / "init.npz")
+    start = to_cloud(init_params(xyz, rgb, 0, 0.1))
+    al = json.loads((out / "work" / "alignment.json").read_text())
+    view_ids = report["stages"]["train"]["result"]["test_ids"]
+    from flope.dataset import BopDataset
+
+    views = BopDataset(ds)
+    before = np.mean([psnr(rasterize(start, PinholeCamera.from_K(views[k].K, 128, 96), np.array(al["world_from_camera"][k]),
+                                     backend="numba").rgb, views[k].rgb / 255.0) for k in view_ids])
+    # measured: 6.4 dB at the start, 10.3 dB after 80 iterations (the greenhouse beyond the depth range stays black)
+    assert np.isfinite(m["psnr_db"]) and m["psnr_db"] > before + 1.0 and 0.0 < m["ssim"] <= 1.0, (before, m)
+    assert report["stages"]["train"]["result"]["iterations"] == 80
+    sheet = cv2.imread(str(out / "preview.jpg"))
+    assert sheet is not None and sheet.shape[1] == 2 * 320 + 4
+    rec = Recorder()
+    reconstruct(ds, out, cfg, progress=rec)
+    assert all(skipped for _, skipped in rec.finished) and len(rec.finished) == 5

@@ -51,6 +51,7 @@ def reconstruct_command(
         depth_scale: Optional[float] = typer.Option(None, help="Metres per depth unit of an RGB-D recording folder."),
         video_frames: int = typer.Option(150, help="Frames picked from a video (sharpest per span of time)."),
         threads: int = typer.Option(2, help="SfM threads."),
+        iterations: Optional[int] = typer.Option(None, help="Training iterations (default: as many as --hours allows)."),
         until: Optional[str] = typer.Option(None, help="Stop after this stage: sfm, align, init, train or write."),
         seed: int = typer.Option(0, help="Seed of SfM and training."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Start again in an OUT holding a reconstruction with other arguments.")) -> None:
@@ -64,7 +65,7 @@ def reconstruct_command(
                             scale=scale, marker_size_m=marker_size, marker_dictionary=marker_dictionary,
                             intrinsics=intrinsics, poses_file=None if poses_file is None else str(poses_file),
                             images=None if images is None else str(images), video_frames=video_frames,
-                            depth_scale=depth_scale)
+                            depth_scale=depth_scale, iterations=iterations)
     with RichFitProgress(console, label="reconstruct") as progress:
         stages = reconstruct(capture, out, cfg, until=until, overwrite=overwrite, progress=progress,
                              command=command_line())

@@ -47,21 +47,26 @@ def backproject_depth(rgb_u8: np.ndarray, depth_m: np.ndarray, K: np.ndarray, wo
 def init_points(*, sparse_xyz: np.ndarray | None = None, sparse_rgb: np.ndarray | None = None,
                 frames: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None,
                 centre: np.ndarray, camera_distance_m: float, voxel_m: float = 0.004,
-                max_points: int = MAX_INIT_POINTS, stride: int = 4) -> tuple[np.ndarray, np.ndarray, dict]:
+                max_points: int = MAX_INIT_POINTS, stride: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Initial points (M, 3) and colours (M, 3) in [0, 1]: back-projected depth of ``frames``
-    ((rgb_u8, depth_m, K, world_from_camera) each) when given, else the sparse points; points
+    ((rgb_u8, depth_m, K, world_from_camera) each) and the sparse points, either or both; points
     farther than ``FAR_OF_CAMERA_DISTANCE`` × ``camera_distance_m`` from ``centre`` dropped,
-    then voxel-subsampled (the voxel grown by 25 % steps until at most ``max_points`` remain)."""
+    ``stride``: every n-th pixel (default: about 160 across a frame); then voxel-subsampled (the voxel grown by 25 % steps until at most ``max_points`` remain)."""
     far = FAR_OF_CAMERA_DISTANCE * camera_distance_m
+    xs, cs, source = [], [], []
     if frames:
-        parts = [backproject_depth(*f, stride=stride, max_depth_m=far) for f in frames]
-        xyz = np.concatenate([p for p, _ in parts])
-        rgb = np.concatenate([c for _, c in parts])
-        source = "depth"
-    elif sparse_xyz is not None and len(sparse_xyz):
-        xyz, rgb, source = np.asarray(sparse_xyz, np.float64), np.asarray(sparse_rgb, np.float64), "sparse"
-    else:
+        step = stride or max(1, frames[0][1].shape[1] // 160)  # about 160 samples across a frame
+        parts = [backproject_depth(*f, stride=step, max_depth_m=far) for f in frames]
+        xs += [p for p, _ in parts]
+        cs += [c for _, c in parts]
+        source.append("depth")
+    if sparse_xyz is not None and len(sparse_xyz):  # SfM points also reach past the depth's range
+        xs.append(np.asarray(sparse_xyz, np.float64))
+        cs.append(np.asarray(sparse_rgb, np.float64))
+        source.append("sparse")
+    if not source:
         raise FlopeError("init: no points: the sparse model is empty and the capture has no depth")
+    xyz, rgb, source = np.concatenate(xs), np.concatenate(cs), "+".join(source)
     keep = np.linalg.norm(xyz - centre, axis=1) < far
     xyz, rgb = xyz[keep], rgb[keep]
     if len(xyz) == 0:

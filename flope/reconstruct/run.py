@@ -53,6 +53,7 @@ class ReconstructConfig:
     voxel_m: float = 0.004
     max_init_points: int = 200_000
     test_every: int = 8            # every n-th registered frame is held out of training (0: none)
+    iterations: int | None = None  # training iterations; None: as many as the budget allows
 
     def validate(self) -> None:
         if self.poses not in ("auto", "known", "sfm"):
@@ -63,6 +64,8 @@ class ReconstructConfig:
             raise FlopeError(f"--hours: must be a finite number > 0, got {self.hours}")
         if self.threads < 1:
             raise FlopeError(f"--threads: must be >= 1, got {self.threads}")
+        if self.iterations is not None and self.iterations < 1:
+            raise FlopeError(f"--iterations: must be >= 1, got {self.iterations}")
         if self.test_every < 0 or self.test_every == 1:
             raise FlopeError(f"--test-every: 0 (no held-out views) or >= 2, got {self.test_every}")
 
@@ -98,7 +101,8 @@ def _stage_sfm(cap: Capture, mode: str, cfg: ReconstructConfig, work: Path) -> t
         from .init import backproject_depth, voxel_subsample
 
         n = len(cap)
-        parts = [backproject_depth(cap.images[i], cap.depths[i], cap.K[i], cap.world_from_camera[i], stride=16)
+        parts = [backproject_depth(cap.images[i], cap.depths[i], cap.K[i], cap.world_from_camera[i],
+                                   stride=max(1, cap.size_wh[0] // 40))
                  for i in range(n)]
         xyz, rgb = voxel_subsample(np.concatenate([p for p, _ in parts]), np.concatenate([c for _, c in parts]), 0.01)
         model = SparseModel(np.arange(n), cap.world_from_camera.copy(), cap.K.copy(), xyz, rgb,
@@ -142,7 +146,8 @@ def _stage_init(cap: Capture, cfg: ReconstructConfig, work: Path) -> tuple[list[
     if cap.depths is not None:
         frames = [(cap.images[int(i)], cap.depths[int(i)], model.K[k], poses[k]) for k, i in enumerate(model.image_index)]
     xyz_w = model.xyz @ T[:3, :3].T + T[:3, 3]
-    xyz, rgb, info = init_points(sparse_xyz=xyz_w, sparse_rgb=model.rgb, frames=frames,
+    measured = len(model.obs_point) > 0 or cap.points_xyz is not None  # not points taken from the depth itself
+    xyz, rgb, info = init_points(sparse_xyz=xyz_w if measured else None, sparse_rgb=model.rgb, frames=frames,
                                  centre=np.asarray(al["centre_world"]), camera_distance_m=float(al["camera_distance_m"]),
                                  voxel_m=cfg.voxel_m, max_points=cfg.max_init_points)
     return [save_points(work / "init.npz", xyz, rgb)], info
@@ -152,17 +157,19 @@ CALIBRATION_ITERATIONS = 30
 
 
 def _train_config(train_mod, cfg: ReconstructConfig, iterations: int | None = None):
-    """The training's config: the device and seed of ``cfg``; with ``iterations`` the schedule
-    (densification, opacity resets, SH degree steps) scaled from the default's to that many."""
+    """The training's config: the device, seed and threads of ``cfg``; with ``iterations`` the
+    default schedule fitted to that many: densification from 1/14 to 1/2 of the run (INRIA's
+    proportions) but never past the default's, the SH degree raised at most every 1/7 of it,
+    and no opacity reset unless the run is at least twice the reset period (a reset late in a
+    short run leaves the Gaussians no time to recover)."""
     base = train_mod.TrainConfig()
-    changes = {"device": cfg.device, "seed": cfg.seed}
+    changes = {"device": cfg.device, "seed": cfg.seed, "num_threads": cfg.threads}
     if iterations is not None:
-        f = iterations / base.iterations
-        changes.update(iterations=int(iterations),
-                       densify_from=max(1, int(base.densify_from * f)), densify_until=max(2, int(base.densify_until * f)),
-                       densify_every=max(1, int(base.densify_every * min(1.0, f))),
-                       opacity_reset_every=max(1, int(base.opacity_reset_every * f)),
-                       sh_increase_every=max(1, int(base.sh_increase_every * f)))
+        n = int(iterations)
+        changes.update(iterations=n, densify_from=min(base.densify_from, max(1, n // 14)),
+                       densify_until=min(base.densify_until, max(2, n // 2)),
+                       sh_increase_every=min(base.sh_increase_every, max(1, n // 7)),
+                       opacity_reset_every=base.opacity_reset_every if n >= 2 * base.opacity_reset_every else n + 1)
     return replace(base, **changes)
 
 
@@ -215,13 +222,19 @@ def _stage_train(cap: Capture, cfg: ReconstructConfig, state: ReconstructState, 
     held = test_ids(len(idx), cfg.test_every)
     t0 = time.perf_counter()
     plan = state.record("train").get("plan")
+    if plan is None and cfg.iterations is not None:
+        plan = {"iterations": cfg.iterations, "seconds_per_iteration_at_start": None}
+        state.set_plan("train", plan)
     if plan is None:
         iterations, per_it = _iterations_for(train_mod, (images, cams, poses, xyz, rgb), cfg, work, seconds)
         state.set_plan("train", {"iterations": iterations, "seconds_per_iteration_at_start": per_it})
     else:
-        iterations, per_it = int(plan["iterations"]), float(plan["seconds_per_iteration_at_start"])
-    progress.log(f"  training: {iterations} iterations ({per_it * 1000:.0f} ms each at the start) in about "
-                 f"{seconds / 60:.0f} min")
+        iterations, per_it = int(plan["iterations"]), plan["seconds_per_iteration_at_start"]
+    if per_it is None:
+        progress.log(f"  training: {iterations} iterations")
+    else:
+        progress.log(f"  training: {iterations} iterations ({per_it * 1000:.0f} ms each at the start) in about "
+                     f"{seconds / 60:.0f} min")
     tick = progress.counter("train")
     last = {}
 
