@@ -70,6 +70,8 @@ def main() -> None:
     ap.add_argument("--train", action="store_true", help="run the training and write stages too")
     ap.add_argument("--hours", type=float, default=0.5, help="budget of each reconstruction")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--train-scale", type=float, default=1.0, help="training image size / capture size")
+    ap.add_argument("--max-init-points", type=int, default=200_000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("/tmp/flope_bench_reconstruct"))
@@ -84,7 +86,7 @@ def main() -> None:
     for mode in a.modes.split(","):
         print(f"[{mode}]", flush=True)
         cfg = ReconstructConfig(poses=mode, hours=a.hours, device=a.device, threads=a.threads, seed=a.seed,
-                                depth_scale=0.0001)
+                                depth_scale=0.0001, train_scale=a.train_scale, max_init_points=a.max_init_points)
         t0 = time.perf_counter()
         stages = reconstruct(rec, a.out / f"out_{mode}", cfg, until=until, progress=Log())
         res = {"seconds": {k: v.get("seconds") for k, v in stages.items()}, "wall_s": time.perf_counter() - t0,

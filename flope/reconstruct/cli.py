@@ -52,6 +52,8 @@ def reconstruct_command(
         video_frames: int = typer.Option(150, help="Frames picked from a video (sharpest per span of time)."),
         threads: int = typer.Option(2, help="SfM threads."),
         iterations: Optional[int] = typer.Option(None, help="Training iterations (default: as many as --hours allows)."),
+        train_scale: float = typer.Option(1.0, help="Train on images scaled by this factor (0 < s <= 1; 0.5 = a quarter of the pixels)."),
+        max_init_points: int = typer.Option(200_000, help="At most this many initial points (voxel-subsampled)."),
         until: Optional[str] = typer.Option(None, help="Stop after this stage: sfm, align, init, train or write."),
         seed: int = typer.Option(0, help="Seed of SfM and training."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Start again in an OUT holding a reconstruction with other arguments.")) -> None:
@@ -65,7 +67,8 @@ def reconstruct_command(
                             scale=scale, marker_size_m=marker_size, marker_dictionary=marker_dictionary,
                             intrinsics=intrinsics, poses_file=None if poses_file is None else str(poses_file),
                             images=None if images is None else str(images), video_frames=video_frames,
-                            depth_scale=depth_scale, iterations=iterations)
+                            depth_scale=depth_scale, iterations=iterations,
+                            train_scale=train_scale, max_init_points=max_init_points)
     with RichFitProgress(console, label="reconstruct") as progress:
         stages = reconstruct(capture, out, cfg, until=until, overwrite=overwrite, progress=progress,
                              command=command_line())

@@ -54,6 +54,7 @@ class ReconstructConfig:
     max_init_points: int = 200_000
     test_every: int = 8            # every n-th registered frame is held out of training (0: none)
     iterations: int | None = None  # training iterations; None: as many as the budget allows
+    train_scale: float = 1.0       # the training's image size / the capture's (0 < s <= 1)
 
     def validate(self) -> None:
         if self.poses not in ("auto", "known", "sfm"):
@@ -64,6 +65,8 @@ class ReconstructConfig:
             raise FlopeError(f"--hours: must be a finite number > 0, got {self.hours}")
         if self.threads < 1:
             raise FlopeError(f"--threads: must be >= 1, got {self.threads}")
+        if not 0 < self.train_scale <= 1:
+            raise FlopeError(f"--train-scale: must be in (0, 1], got {self.train_scale}")
         if self.iterations is not None and self.iterations < 1:
             raise FlopeError(f"--iterations: must be >= 1, got {self.iterations}")
         if self.test_every < 0 or self.test_every == 1:
@@ -163,7 +166,7 @@ def _train_config(train_mod, cfg: ReconstructConfig, iterations: int | None = No
     and no opacity reset unless the run is at least twice the reset period (a reset late in a
     short run leaves the Gaussians no time to recover)."""
     base = train_mod.TrainConfig()
-    changes = {"device": cfg.device, "seed": cfg.seed, "num_threads": cfg.threads}
+    changes = {"device": cfg.device, "seed": cfg.seed, "num_threads": cfg.threads, "resolution_scale": cfg.train_scale}
     if iterations is not None:
         n = int(iterations)
         changes.update(iterations=n, densify_from=min(base.densify_from, max(1, n // 14)),

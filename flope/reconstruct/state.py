@@ -30,7 +30,8 @@ WORK_DIR = "work"
 STAGES = ("sfm", "align", "init", "train", "write")
 # the first stage each argument changes; any other argument (the capture, SfM's) is "sfm"
 STAGE_OF_ARG = {"scale": "align", "marker_size_m": "align", "marker_dictionary": "align",
-                "voxel_m": "init", "max_init_points": "init", "test_every": "train", "iterations": "train"}
+                "voxel_m": "init", "max_init_points": "init", "test_every": "train", "iterations": "train",
+                "train_scale": "train"}
 OUTPUT_FILES = ("gaussians.ply", "flowers.json", "scene.json", "reconstruct.json", "preview.jpg")
 
 
