@@ -195,8 +195,8 @@ def _iterations_for(train_mod, args: tuple, cfg: ReconstructConfig, work: Path, 
     shutil.rmtree(calib, ignore_errors=True)
     first, last = min(marks), max(marks)
     per_it = (marks[last] - marks[first]) / max(1, last - first)
-    # densification multiplies the Gaussians (and the time per iteration) about 3x on average
-    n = int(seconds / max(3.0 * per_it, 1e-6))
+    # densification adds Gaussians and time per iteration: 1.5x the calibration's on average
+    n = int(seconds / max(1.5 * per_it, 1e-6))
     return max(100, min(train_mod.TrainConfig().iterations, n)), per_it
 
 
