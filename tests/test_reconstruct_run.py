@@ -128,6 +128,7 @@ def test_cli_reports_one_line(images_only, tmp_path):
                                  "--until", "sfm"])
     assert r.exit_code == 2
     assert "has no camera poses" in r.output and "--poses sfm" in r.output
+    assert not (tmp_path / "o").exists()   # refused before anything was written
     r = CliRunner().invoke(app, ["reconstruct", str(images_only / "images"), str(tmp_path / "o2"), "--poses", "guess"])
     assert r.exit_code == 2 and "--poses: expected known, sfm or auto" in r.output
 

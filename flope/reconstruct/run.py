@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import FlopeError
+from ..errors import FlopeError, FlopeWarning
 from ..fit.progress import FitProgress
 from ..geometry import transform_poses
 from ..io_utils import write_json_atomic
@@ -205,13 +206,7 @@ def _stage_train(cap: Capture, cfg: ReconstructConfig, state: ReconstructState, 
     from ..geometry import PinholeCamera
     from ..scene.gaussians import write_ply
 
-    try:
-        from . import train as train_mod
-    except ModuleNotFoundError as e:
-        if e.name not in ("flope.reconstruct.train",):
-            raise
-        raise FlopeError("the train stage needs flope.reconstruct.train (3DGS training), which this install lacks; "
-                         "the sfm, align and init results are kept in OUT/work (re-run to resume)") from None
+    from . import train as train_mod  # torch: without it, a one-line error naming the [ml] extra
     work = state.work
     model = SparseModel.load(work / "sparse.npz")
     al = _read_alignment(work)
@@ -301,7 +296,9 @@ def _stage_write(cap: Capture, cfg: ReconstructConfig, state: ReconstructState) 
     meta = {"units": "m", "plant_bounds": al["plant_bounds"], "source": "flope reconstruct",
             "reconstruct": {k: al[k] for k in ("world_from_model", "scale_from", "up_from", "centre_world")}}
     write_json_atomic(out / "scene.json", meta)
-    load_scene(out)  # what was written reads back as a flope scene
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*the scene has no flowers", category=FlopeWarning)
+        load_scene(out)  # what was written reads back as a flope scene
     idx = [int(i) for i in model.image_index]
     h, w = cap.images[0].shape[:2]
     poses = [np.asarray(T) for T in al["world_from_camera"]]
@@ -353,25 +350,26 @@ def reconstruct(capture: str | Path, out: str | Path, cfg: ReconstructConfig = R
     progress = progress or FitProgress()
     capture = Path(capture).resolve()
     args = {"capture": str(capture), **{k: v for k, v in asdict(cfg).items() if k not in ("hours", "device")}}
-    state = ReconstructState.open(out, args, command, overwrite)
-    work = state.work
-    work.mkdir(exist_ok=True)
     t_start = time.perf_counter()
     budget = cfg.hours * 3600.0
     cap = _load(capture, cfg)
+    mode = _poses_mode(cap, cfg)   # a capture that cannot be used is refused before OUT is written
+    state = ReconstructState.open(out, args, command, overwrite)
+    work = state.work
+    work.mkdir(exist_ok=True)
+    earlier_s = state.seconds_done()   # the stages finished by earlier runs count against the budget
     progress.log(f"capture: {cap.kind}, {len(cap)} frames {cap.size_wh[0]}x{cap.size_wh[1]}"
                  f"{', depth' if cap.depths is not None else ''}"
                  f"{', poses' if cap.world_from_camera is not None else ''}")
     for n in cap.notes:
         progress.log(f"  {n}")
-    mode = _poses_mode(cap, cfg)
     stop = STAGES.index(until) + 1 if until else len(STAGES)
     planned = {"sfm": 2.0 * len(cap), "align": 5.0, "init": 10.0, "train": None, "write": WRITE_RESERVE_S}
     for i, name in enumerate(STAGES[:stop]):
         if state.finished(name):
             progress.stage_finished(name, float(state.record(name).get("seconds", 0.0)), skipped=True)
             continue
-        spent = state.seconds_done() + (time.perf_counter() - t_start)
+        spent = earlier_s + (time.perf_counter() - t_start)
         plan = planned[name]
         if name == "train":
             plan = max(MIN_TRAIN_S, budget - spent - WRITE_RESERVE_S)
