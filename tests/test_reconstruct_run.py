@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("pycolmap")
 
-from flope.errors import FlopeError
+from flope.errors import FlopeError, FlopeWarning
 from flope.fit.progress import FitProgress
 from flope.reconstruct.run import ReconstructConfig, reconstruct
 from flope.reconstruct.state import STATE_JSON
@@ -146,7 +146,8 @@ def test_full_run_writes_a_flope_scene(plant, tmp_path):
     stages = reconstruct(ds, tmp_path / "out", cfg, progress=Recorder())
     assert list(stages) == ["sfm", "align", "init", "train", "write"]
     out = tmp_path / "out"
-    scene = load_scene(out)
+    with pytest.warns(FlopeWarning, match="the scene has no flowers"):   # annotated next, with flope annotate
+        scene = load_scene(out)
     assert len(scene.gaussians) > 1000 and scene.flowers == [] and scene.meta["units"] == "m"
     lo, hi = np.array(scene.meta["plant_bounds"])
     assert np.all(hi > lo)
