@@ -19,6 +19,7 @@ EXTRA_OF_MODULE = {
     "rosbags": "infer",
     "pyrealsense2": "realsense",
     "ray": "ray", "fsspec": "ray",
+    "pycolmap": "reconstruct",
 }
 
 
