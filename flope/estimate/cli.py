@@ -109,8 +109,9 @@ def estimate(
     engine: str = typer.Option("onnxruntime", "--engine", help="Inference engine of every network: onnxruntime "
                                                                "(float32) or openvino (bf16 on CPUs that have it; "
                                                                "flope[openvino])."),
-    workers: int = typer.Option(1, "--detect-workers", help="Frames detected at once (2 keeps two cores busy when "
-                                                            "the detector is the slowest stage)."),
+    workers: int = typer.Option(2, "--detect-workers", help="Frames detected at once (2 keeps two cores busy when "
+                                                            "the detector is the slowest stage; 1: a frame less "
+                                                            "latency)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the results of an earlier run in --out."),
 ) -> None:
     """Run recordings or a live camera through the estimator P(I, D) and the flower map."""

@@ -81,7 +81,7 @@ class EstimateConfig:
     # (the scale it was trained at, as flope pollinate does), when run_estimate builds the estimator
     detector_imgsz: int | None = None
     prefetch: int = 1
-    detect_workers: int = 1
+    detect_workers: int = 2          # frames detected at once: both cores busy (bench_estimate)
     overwrite: bool = False
     map: MapConfig = field(default_factory=MapConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -216,6 +216,8 @@ def run_estimate(source, out: str | Path, config: EstimateConfig | None = None, 
         raise FlopeError("estimate: the estimator has no detector")
     if cfg.detector_imgsz is not None:
         estimator.detector.imgsz = int(cfg.detector_imgsz)
+    # several frames at once only with a detector that may run on several threads
+    workers = cfg.detect_workers if getattr(estimator.detector, "thread_safe", False) else 1
     prepare_out(out, cfg.overwrite)
 
     posed = bool(getattr(source, "has_poses", True))
@@ -358,7 +360,7 @@ def run_estimate(source, out: str | Path, config: EstimateConfig | None = None, 
             url = view.start()
             if log is not None:
                 log(f"live view: {url}")
-        stream = estimator.estimate_stream(frames(), prefetch=cfg.prefetch, detect_workers=cfg.detect_workers)
+        stream = estimator.estimate_stream(frames(), prefetch=cfg.prefetch, detect_workers=workers)
         while True:
             try:
                 res = next(stream)
@@ -375,7 +377,7 @@ def run_estimate(source, out: str | Path, config: EstimateConfig | None = None, 
                     raise FlopeError(f"estimate: the estimator failed on {MAX_FAILURES_IN_A_ROW} frames in a row "
                                      f"(last: {why})") from err
                 feed.requeue()
-                stream = estimator.estimate_stream(frames(), prefetch=cfg.prefetch, detect_workers=cfg.detect_workers)
+                stream = estimator.estimate_stream(frames(), prefetch=cfg.prefetch, detect_workers=workers)
                 continue
             st["failures_in_a_row"] = 0
             on_result(feed.next_result(on_skipped), res)
