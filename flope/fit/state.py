@@ -14,18 +14,16 @@ damaged one again (and every stage after it), and refuses other arguments unless
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
-from typing import Iterable, Optional
 
 from ..errors import FlopeError, FormatError, OutputExistsError
-from ..io_utils import read_json, write_json_atomic
+from ..io_utils import read_json
 from ..models.folder import MODELS_JSON, file_sha256
+from ..stage_record import StageRecord, remove_written
 from .config import STAGES, config_differences
 
 FIT_FORMAT = "flope.fit/1"
 FIT_JSON = "fit.json"
-WORK_DIR = "work"
 # the model files a fit writes into OUT (and removes again with overwrite); nothing else there is touched
 MODEL_FILES = ("detector.pt", "verifier.pt", "verifier.onnx", "masknet.pt", "masknet.onnx",
                "posenet.pt", "posenet.json", "posenet.onnx", MODELS_JSON)
@@ -64,19 +62,11 @@ def differences(old: dict, new: dict) -> list[str]:
     return out + ["config." + k for k in config_differences(old.get("config") or {}, new.get("config") or {})]
 
 
-class FitState:
+class FitState(StageRecord):
     """The fit record of one OUT folder (see the module doc)."""
 
-    def __init__(self, out: Path, obj: dict):
-        self.out, self.obj = Path(out), obj
-
-    @property
-    def path(self) -> Path:
-        return self.out / FIT_JSON
-
-    @property
-    def work(self) -> Path:
-        return self.out / WORK_DIR
+    STATE_JSON = FIT_JSON
+    STAGES = STAGES
 
     @classmethod
     def open(cls, out: str | Path, args: dict, command: str, overwrite: bool = False) -> "FitState":
@@ -111,49 +101,6 @@ class FitState:
         state.save()
         return state
 
-    def save(self) -> None:
-        write_json_atomic(self.path, self.obj)
-
-    # ------------------------------------------------------------------ stages
-    def record(self, name: str) -> Optional[dict]:
-        return self.obj["stages"].get(name)
-
-    def finished(self, name: str) -> bool:
-        """Done, and every output it recorded still there with its hash."""
-        rec = self.record(name)
-        if not rec or rec.get("status") != "done":
-            return False
-        for rel, sha in (rec.get("outputs") or {}).items():
-            p = self.out / rel
-            if not p.is_file() or file_sha256(p) != sha:
-                return False
-        return True
-
-    def begin(self, name: str, planned_s: float) -> dict:
-        """Mark ``name`` running (again); the records of the stages after it are dropped."""
-        later = STAGES[STAGES.index(name) + 1:]
-        for k in later:
-            self.obj["stages"].pop(k, None)
-        old = self.obj["stages"].get(name) or {}
-        rec = {"status": "running", "attempts": int(old.get("attempts", 0)) + 1, "planned_s": round(planned_s, 1)}
-        if "plan" in old:       # a render's sizes stay those it started with, so it resumes
-            rec["plan"] = old["plan"]
-        self.obj["stages"][name] = rec
-        self.save()
-        return rec
-
-    def set_plan(self, name: str, plan: dict) -> None:
-        self.obj["stages"][name]["plan"] = plan
-        self.save()
-
-    def finish(self, name: str, seconds: float, outputs: Iterable[Path], result: dict) -> dict:
-        rec = self.obj["stages"][name]
-        rec.update(status="done", seconds=round(float(seconds), 2),
-                   outputs={str(Path(p).resolve().relative_to(self.out.resolve())): file_sha256(p) for p in outputs},
-                   result=result)
-        self.save()
-        return rec
-
     def actual_seconds(self) -> dict[str, float]:
         """Seconds of the finished stages in order, up to the first one that is not."""
         out = {}
@@ -166,11 +113,4 @@ class FitState:
 
 def remove_fit_files(out: Path) -> None:
     """Remove what a fit wrote into ``out`` (``work/``, ``fit.json``, the model files), nothing else."""
-    out = Path(out)
-    work = out / WORK_DIR
-    if work.is_dir() and not work.is_symlink():
-        shutil.rmtree(work)
-    for name in (FIT_JSON, *MODEL_FILES):
-        p = out / name
-        if p.is_file() or p.is_symlink():
-            p.unlink()
+    remove_written(out, (FIT_JSON, *MODEL_FILES))

@@ -16,17 +16,14 @@ the first stage they change; other arguments (the capture, the poses, SfM's) are
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
-from typing import Iterable, Optional
 
 from ..errors import FlopeError, FormatError, OutputExistsError
-from ..io_utils import read_json, write_json_atomic
-from ..models.folder import file_sha256
+from ..io_utils import read_json
+from ..stage_record import StageRecord, remove_written
 
 STATE_FORMAT = "flope.reconstruct/1"
 STATE_JSON = "reconstruct_state.json"
-WORK_DIR = "work"
 STAGES = ("sfm", "align", "init", "train", "write")
 # the first stage each argument changes; any other argument (the capture, SfM's) is "sfm"
 STAGE_OF_ARG = {"scale": "align", "marker_size_m": "align", "marker_dictionary": "align",
@@ -35,17 +32,9 @@ STAGE_OF_ARG = {"scale": "align", "marker_size_m": "align", "marker_dictionary":
 OUTPUT_FILES = ("gaussians.ply", "flowers.json", "scene.json", "reconstruct.json", "preview.jpg")
 
 
-class ReconstructState:
-    def __init__(self, out: Path, obj: dict):
-        self.out, self.obj = Path(out), obj
-
-    @property
-    def path(self) -> Path:
-        return self.out / STATE_JSON
-
-    @property
-    def work(self) -> Path:
-        return self.out / WORK_DIR
+class ReconstructState(StageRecord):
+    STATE_JSON = STATE_JSON
+    STAGES = STAGES
 
     @classmethod
     def open(cls, out: str | Path, args: dict, command: str, overwrite: bool = False) -> "ReconstructState":
@@ -84,60 +73,10 @@ class ReconstructState:
         state.save()
         return state
 
-    def save(self) -> None:
-        write_json_atomic(self.path, self.obj)
-
-    def record(self, name: str) -> Optional[dict]:
-        return self.obj["stages"].get(name)
-
-    def finished(self, name: str) -> bool:
-        rec = self.record(name)
-        if not rec or rec.get("status") != "done":
-            return False
-        for rel, sha in (rec.get("outputs") or {}).items():
-            p = self.out / rel
-            if not p.is_file() or file_sha256(p) != sha:
-                return False
-        return True
-
-    def begin(self, name: str, planned_s: float | None = None) -> None:
-        """Mark ``name`` running (again); the records of the stages after it are dropped."""
-        for k in STAGES[STAGES.index(name) + 1:]:
-            self.obj["stages"].pop(k, None)
-        old = self.obj["stages"].get(name) or {}
-        rec = {"status": "running", "attempts": int(old.get("attempts", 0)) + 1,
-               "planned_s": None if planned_s is None else round(float(planned_s), 1)}
-        if "plan" in old:  # a training resumes with the schedule it started with
-            rec["plan"] = old["plan"]
-        self.obj["stages"][name] = rec
-        self.save()
-
-    def set_plan(self, name: str, plan: dict) -> None:
-        self.obj["stages"][name]["plan"] = plan
-        self.save()
-
-    def fail(self, name: str, message: str) -> None:
-        self.obj["stages"][name].update(status="failed", error=message)
-        self.save()
-
-    def finish(self, name: str, seconds: float, outputs: Iterable[Path], result: dict) -> None:
-        rec = self.obj["stages"][name]
-        rec.update(status="done", seconds=round(float(seconds), 2),
-                   outputs={str(Path(p).resolve().relative_to(self.out.resolve())): file_sha256(p) for p in outputs},
-                   result=result)
-        rec.pop("error", None)
-        self.save()
-
     def seconds_done(self) -> float:
         return float(sum(float(r.get("seconds", 0.0)) for r in self.obj["stages"].values() if r.get("status") == "done"))
 
 
 def remove_files(out: Path) -> None:
     """Remove what a reconstruction wrote into ``out`` (``work/``, the state, the outputs)."""
-    work = out / WORK_DIR
-    if work.is_dir() and not work.is_symlink():
-        shutil.rmtree(work)
-    for name in (STATE_JSON, *OUTPUT_FILES):
-        p = out / name
-        if p.is_file() or p.is_symlink():
-            p.unlink()
+    remove_written(out, (STATE_JSON, *OUTPUT_FILES))
