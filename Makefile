@@ -12,7 +12,7 @@ test:
 	bash scripts/setup.sh --test
 	bash scripts/test.sh
 
-# the tests not marked slow (under 2 minutes on 2 cores)
+# the tests not marked slow (about 4 minutes on 2 cores)
 test-fast:
 	bash scripts/setup.sh --test
 	bash scripts/test.sh -m "not slow"
