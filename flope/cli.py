@@ -250,7 +250,7 @@ def render(scene: Path = typer.Argument(..., help="Scene folder."),
            sheet: bool = typer.Option(True, help="Write contact_sheet.png."),
            appearance: Literal["none", "train"] = typer.Option(
                "none", help="RGB randomisation: none (evaluation renders) or train (AppearanceConfig.training())."),
-           ray: bool = typer.Option(False, "--ray", help="Render the views as Ray tasks (needs flope[ray]): on the "
+           ray: bool = typer.Option(False, "--ray", help="Render the views as Ray tasks (needs flope\\[ray]): on the "
                                     "cluster of --ray-address or RAY_ADDRESS, else on a local one started for the job."),
            ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --ray).")) -> None:
     """Render a labelled RGB-D dataset (resumes an interrupted run of the same command)."""

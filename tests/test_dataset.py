@@ -223,3 +223,31 @@ def test_views_written_on_the_writer_thread_match_the_synchronous_path(toy_scene
     (bad / "synth" / "000000" / "rgb").write_text("not a folder")
     with pytest.raises(OSError):
         render_views(ViewRenderer(scene, cfg, bad), list(enumerate(poses)))
+
+
+@pytest.mark.parametrize("width,height", [(160, 120), (131, 37), (8, 1), (1, 9)])
+def test_bilevel_mask_png_equals_the_whole_mask(width, height):
+    """encode_png_bilevel from a box's rows decodes (cv2 and PIL) to the whole-image mask, for
+    boxes at every edge, widths that are not a multiple of 8, a full-image box and an empty one."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    from flope.dataset.bop import encode_png_bilevel
+
+    g = np.random.default_rng(width * 1000 + height)
+    boxes = [(0, 0, width, height), (0, 0, 1, 1), (width - 1, height - 1, 1, 1), (0, 0, 0, 0)]
+    for _ in range(6):
+        x0, y0 = int(g.integers(0, width)), int(g.integers(0, height))
+        boxes.append((x0, y0, int(g.integers(1, width - x0 + 1)), int(g.integers(1, height - y0 + 1))))
+    for x0, y0, w, h in boxes:
+        crop = g.random((h, w)) < 0.5
+        whole = np.zeros((height, width), bool)
+        whole[y0:y0 + h, x0:x0 + w] = crop
+        data = encode_png_bilevel(height, width, x0, y0, crop)
+        assert np.array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), whole * np.uint8(255))
+        img = Image.open(io.BytesIO(data))
+        assert img.mode == "1" and np.array_equal(np.asarray(img), whole)
+    with pytest.raises(ValueError):
+        encode_png_bilevel(height, width, width, 0, np.ones((1, 1), bool))

@@ -56,3 +56,9 @@ def test_render_dataset_validates_before_touching_out(tmp_path):
     with pytest.raises(RenderConfigError, match="views"):
         render_dataset(tmp_path / "no-scene", tmp_path / "ds", RenderConfig(views=0))
     assert not (tmp_path / "ds").exists()
+
+
+def test_help_names_the_ray_extra():
+    """Option help is rich markup: an extra's name in brackets must reach the screen."""
+    r = CliRunner().invoke(app, ["render", "--help"], env={"COLUMNS": "240"})
+    assert r.exit_code == 0 and "flope[ray]" in r.output

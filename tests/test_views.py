@@ -98,3 +98,53 @@ def test_depth_uint16_roundtrip():
     u = depth_to_uint16(d, 0.1)
     assert u.dtype == np.uint16 and u[0, 0] == 0 and u[0, 4] == 0   # out of uint16 range -> invalid
     np.testing.assert_allclose(depth_from_uint16(u, 0.1)[0, :4], d[0, :4], atol=1e-4)
+
+
+def _simulate_depth_whole_image(depth_z_m, rng, config):
+    """The sensor model written plainly, every step over the whole image: the twin that
+    :func:`simulate_depth` (which does the arithmetic only where it matters) must equal."""
+    import cv2
+
+    z = np.asarray(depth_z_m, dtype=np.float32)
+    h, w = z.shape
+    valid = (z >= config.min_depth_m) & (z <= config.max_depth_m)
+    zz = np.where(z > 0, z, 10.0).astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    zmax, zmin = cv2.dilate(zz, k), cv2.erode(zz, k)
+    edges = (zmax - zmin) > config.edge_jump_rel * np.maximum(zmin, 1e-3)
+    if config.edge_dilate_px > 0:
+        edges = cv2.dilate(edges.astype(np.uint8), np.ones((2 * config.edge_dilate_px + 1,) * 2, np.uint8)) > 0
+    valid &= ~edges
+    if config.dropout_prob > 0:
+        seeds = rng.random((h, w)) < config.dropout_prob * config.far_factor(z, config.far_dropout_gain)
+        valid &= ~(cv2.dilate(seeds.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    sigma = config.sigma_m(z)
+    white = rng.standard_normal((h, w)).astype(np.float32)
+    coarse = rng.standard_normal((max(2, h // 32), max(2, w // 32))).astype(np.float32)
+    smooth = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    a = config.lowfreq_fraction
+    noise = sigma * (np.sqrt(1 - a * a) * white + a * smooth)
+    out = np.where(valid, z + noise, 0.0).astype(np.float32)
+    out[out < 0] = 0
+    return out
+
+
+@pytest.mark.parametrize("config", [DepthSensorConfig(), DepthSensorConfig(max_depth_m=0.5, edge_dilate_px=0),
+                                    DepthSensorConfig(dropout_prob=0.05, far_dropout_gain=6.0),
+                                    DepthSensorConfig(dropout_prob=0.0), DepthSensorConfig().scaled_to(320)])
+def test_depth_sensor_equals_its_whole_image_twin(config):
+    """Bit for bit, on depth maps with objects near and far, empty pixels, a far background,
+    and NaN and inf."""
+    g = np.random.default_rng(5)
+    h, w = 90, 131
+    z = np.where(g.random((h, w)) < 0.3, 0.0, 0.08 + 1.6 * g.random((h, w))).astype(np.float32)
+    z[10:40, 20:70] = 0.2 + 0.01 * g.random((30, 50))   # a flower-like patch
+    z[50:80, 60:120] = 1.2                              # beyond the ideal range
+    maps = [z, np.zeros((h, w), np.float32), np.full((h, w), 3.0, np.float32), z.copy(), z.copy()]
+    maps[3][5, 5], maps[3][60, 7] = np.nan, np.nan
+    maps[4][7, 9] = np.inf
+    for i, zi in enumerate(maps):
+        got = simulate_depth(zi, np.random.default_rng([2, i]), config)
+        want = _simulate_depth_whole_image(zi, np.random.default_rng([2, i]), config)
+        assert got.dtype == want.dtype == np.float32 and got.shape == zi.shape
+        assert np.array_equal(got, want), (i, int((got != want).sum()))

@@ -167,13 +167,44 @@ def view_ground_truth(flowers, world_from_camera: np.ndarray, K: np.ndarray, wid
 MAX_FLOWER_ID = 65534
 
 
-def _png_params(compression: int = 1, rle: bool = False, bilevel: bool = False) -> list[int]:
+def _png_params(compression: int = 1, rle: bool = False, bilevel: bool = False, up: bool = False) -> list[int]:
+    """cv2's PNG options. ``up``: every row filtered against the one above (no per-row search
+    over the five filters): 2-3× faster on depth and id images, and as small or smaller."""
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
     if bilevel:
         params += [cv2.IMWRITE_PNG_BILEVEL, 1]
     if rle:
         params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    if up:
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
     return params
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    import struct
+    import zlib
+
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def encode_png_bilevel(height: int, width: int, x0: int, y0: int, crop: np.ndarray) -> bytes:
+    """A 1-bit greyscale PNG of a ``height`` × ``width`` mask that is False outside the box whose
+    top-left corner is ``(x0, y0)`` and ``crop`` (bool) inside it: the file ``write_png(...,
+    bilevel=True)`` writes for the whole mask, up to zlib's choices, built from the box's rows
+    alone (no whole-image pass per mask). cv2 reads it back as 0/255, PIL as bool."""
+    import struct
+    import zlib
+
+    if x0 < 0 or y0 < 0 or x0 + crop.shape[1] > width or y0 + crop.shape[0] > height:
+        raise ValueError(f"box at ({x0}, {y0}) of {crop.shape[1]}x{crop.shape[0]} px outside {width}x{height}")
+    stride = (width + 7) // 8
+    raw = np.zeros((height, 1 + stride), np.uint8)  # a filter byte (0: none) and the packed row
+    band = np.zeros((crop.shape[0], stride * 8), np.bool_)
+    band[:, x0:x0 + crop.shape[1]] = crop
+    raw[y0:y0 + crop.shape[0], 1:] = np.packbits(band, axis=1)
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), 1))
+            + _png_chunk(b"IEND", b""))
 
 
 def _encode(ext: str, img: np.ndarray, params: list[int], path: Path) -> bytes:
@@ -193,22 +224,20 @@ def encode_view_files(root: Path, im_id: int, rgb_u8: np.ndarray, depth_measured
     sd = scene_dir(root)
     paths = [sd / "rgb" / f"{im_id:06d}.jpg", sd / "depth" / f"{im_id:06d}.png", sd / "flower_id" / f"{im_id:06d}.png"]
     out = [(paths[0], _encode(".jpg", cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95], paths[0])),
-           (paths[1], _encode(".png", depth_to_uint16(depth_measured_m, depth_scale_mm), _png_params(), paths[1]))]
+           (paths[1], _encode(".png", depth_to_uint16(depth_measured_m, depth_scale_mm), _png_params(rle=True, up=True),
+                              paths[1]))]
     ids_u16 = np.where(flower_id_map >= 0, flower_id_map + 1, 0).astype(np.uint16)
-    out.append((paths[2], _encode(".png", ids_u16, _png_params(rle=True), paths[2])))
-    mask = np.zeros(flower_id_map.shape, np.uint8)
+    out.append((paths[2], _encode(".png", ids_u16, _png_params(rle=True, up=True), paths[2])))
+    height, width = flower_id_map.shape
     for gt_idx, g in enumerate(gts):
         x, y, w, h = g["bbox_visib"]  # the flower's pixels lie in its visible box ...
-        crop = flower_id_map[max(y, 0):y + h, max(x, 0):x + w] == g["flower_id"] if w > 0 else None
-        if crop is not None and crop.sum() == g["px_count_visib"]:
-            mask[max(y, 0):y + h, max(x, 0):x + w] = crop.view(np.uint8) * np.uint8(255)
-            m = mask
-        else:  # ... unless the record says otherwise: the whole image then
-            m = (flower_id_map == g["flower_id"]).astype(np.uint8) * 255
+        x0, y0 = max(x, 0), max(y, 0)
+        crop = flower_id_map[y0:y + h, x0:x + w] == g["flower_id"] if w > 0 else None
+        if crop is None or crop.sum() != g["px_count_visib"]:  # ... unless the record says otherwise
+            x0 = y0 = 0
+            crop = flower_id_map == g["flower_id"]
         path = sd / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png"
-        out.append((path, _encode(".png", m, _png_params(bilevel=True), path)))
-        if w > 0:
-            mask[max(y, 0):y + h, max(x, 0):x + w] = 0
+        out.append((path, encode_png_bilevel(height, width, x0, y0, crop)))
     return out
 
 

@@ -34,7 +34,7 @@ from ..geometry.camera import REF_WIDTH_PX
 @dataclass(frozen=True)
 class DepthSensorConfig:
     min_depth_m: float = 0.07
-    max_depth_m: float = 1.5       # no depth beyond (0.5 = only the ideal range: the pre-2026-12-16 model)
+    max_depth_m: float = 1.5       # no depth beyond (0.5: only the ideal range)
     ideal_max_m: float = 0.50      # the D405's ideal range ends here; beyond it the error grows faster
     far_subpixel_gain: float = 1.0  # subpixel × (1 + gain·(z − ideal_max)/ideal_max) beyond ideal_max
     far_dropout_gain: float = 2.0   # dropout_prob × (1 + gain·(z − ideal_max)/ideal_max) beyond ideal_max
@@ -65,32 +65,46 @@ class DepthSensorConfig:
 
 def simulate_depth(depth_z_m: np.ndarray, rng: np.random.Generator,
                    config: DepthSensorConfig = DepthSensorConfig()) -> np.ndarray:
-    """Clean rendered z-depth (metres, 0 = nothing) -> D405-like measured z-depth (0 = invalid)."""
+    """Clean rendered z-depth (metres, 0 = nothing) -> D405-like measured z-depth (0 = invalid).
+
+    The random draws are whole images, in a fixed order (dropout uniforms, white noise, the
+    coarse field), so a seed gives the same measurement whatever the scene; the arithmetic on
+    them is done only where it can change the result (the few dropout candidates, the valid
+    pixels)."""
     z = np.asarray(depth_z_m, dtype=np.float32)
     h, w = z.shape
     valid = (z >= config.min_depth_m) & (z <= config.max_depth_m)
     # Depth edges: where a 3×3 window's range is a large fraction of the depth.
-    zz = np.where(z > 0, z, 10.0).astype(np.float32)
+    zz = np.where(z > 0, z, np.float32(10.0))
     k = np.ones((3, 3), np.uint8)
     zmax = cv2.dilate(zz, k)
     zmin = cv2.erode(zz, k)
     edges = (zmax - zmin) > config.edge_jump_rel * np.maximum(zmin, 1e-3)
     if config.edge_dilate_px > 0:
-        edges = cv2.dilate(edges.astype(np.uint8), np.ones((2 * config.edge_dilate_px + 1,) * 2, np.uint8)) > 0
+        edges = cv2.dilate(edges.view(np.uint8), np.ones((2 * config.edge_dilate_px + 1,) * 2, np.uint8)).view(np.bool_)
     valid &= ~edges
     if config.dropout_prob > 0:
-        seeds = rng.random((h, w)) < config.dropout_prob * config.far_factor(z, config.far_dropout_gain)
-        blobs = cv2.dilate(seeds.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        u = rng.random((h, w))
+        # a pixel is a seed when u < dropout_prob · far_factor(z); far_factor is largest at the
+        # largest depth, so only pixels under that bound are candidates
+        zmax = float(np.fmax.reduce(z, axis=None))   # NaN ignored
+        bound = config.dropout_prob * float(config.far_factor(zmax, config.far_dropout_gain))
+        cand = np.flatnonzero(u < bound)
+        seeds = np.zeros(h * w, np.uint8)
+        zc = z.reshape(-1)[cand]
+        seeds[cand[u.reshape(-1)[cand] < config.dropout_prob * config.far_factor(zc, config.far_dropout_gain)]] = 1
+        blobs = cv2.dilate(seeds.reshape(h, w), np.ones((3, 3), np.uint8)).view(np.bool_)
         valid &= ~blobs
-    sigma = config.sigma_m(z)
     white = rng.standard_normal((h, w)).astype(np.float32)
     coarse = rng.standard_normal((max(2, h // 32), max(2, w // 32))).astype(np.float32)
     smooth = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
     a = config.lowfreq_fraction
-    noise = sigma * (np.sqrt(1 - a * a) * white + a * smooth)
-    out = np.where(valid, z + noise, 0.0).astype(np.float32)
-    out[out < 0] = 0
-    return out
+    idx = np.flatnonzero(valid)
+    zv = z.reshape(-1)[idx]
+    noise = config.sigma_m(zv) * (np.sqrt(1 - a * a) * white.reshape(-1)[idx] + a * smooth.reshape(-1)[idx])
+    out = np.zeros(h * w, np.float32)
+    out[idx] = np.maximum((zv + noise).astype(np.float32), np.float32(0.0))
+    return out.reshape(h, w)
 
 
 def depth_to_uint16(depth_m: np.ndarray, depth_scale_mm: float = 0.1) -> np.ndarray:
