@@ -49,3 +49,29 @@ def write_toy_scene(folder):
     save_scene(folder, Scene(GaussianCloud.concat(parts), flowers,
                              {"plant_bounds": [[-0.1, -0.15, 0.35], [0.05, 0.15, 0.65]]}))
     return folder
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """The two-node test cluster of ``tests/ray_test_cluster.py``, one for the whole test run."""
+    from ray_test_cluster import two_node_cluster  # first: it sets the auth token before ray is imported
+
+    pytest.importorskip("ray")
+
+    with two_node_cluster() as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def ray_driver(ray_cluster):
+    """This process connected to the test cluster as a Ray driver (one job per test module);
+    yields the :class:`flope.cluster.RayOptions` naming it."""
+    import ray
+
+    from flope.cluster import RayOptions, connect
+
+    try:
+        connect(RayOptions(address=ray_cluster["address"]))
+        yield RayOptions(address=ray_cluster["address"])
+    finally:
+        ray.shutdown()

@@ -7,18 +7,15 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 
-_TOKEN = __import__("secrets").token_hex(32)  # the test cluster's own auth token
-# this process joins the test cluster as a driver too: Ray reads its auth settings once
-os.environ.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=_TOKEN)
+import ray_test_cluster  # noqa: F401  (first: it gives this process the test cluster's auth token)
+
 ray = pytest.importorskip("ray")
 pytest.importorskip("fsspec")
 
@@ -27,7 +24,6 @@ from flope.dataset import RenderConfig, render_dataset  # noqa: E402
 from flope.errors import FlopeError  # noqa: E402
 from flope.views import ViewSamplerConfig  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 LABELS = ("scene_gt.json", "scene_gt_info.json", "scene_camera.json")
 VIEWS, W, H, SEED = 8, 160, 120, 3
 SAMPLER = dict(min_dist_m=0.12, max_dist_m=0.3)  # what the CLI options below set
@@ -35,71 +31,6 @@ SAMPLER = dict(min_dist_m=0.12, max_dist_m=0.3)  # what the CLI options below se
 
 def _cfg(views=VIEWS, width=W, height=H) -> RenderConfig:
     return RenderConfig(views=views, seed=SEED, width=width, height=height, sampler=ViewSamplerConfig(**SAMPLER))
-
-
-def _env() -> dict:
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), RAY_USAGE_STATS_ENABLED="0",
-               RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=_TOKEN)
-    env.setdefault("NUMBA_CACHE_DIR", str(Path(sys.prefix) / "numba-cache"))
-    return env
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _cluster_procs(temp_dir: str) -> list:
-    """The processes of the test's own cluster: those whose command line names its temp dir,
-    and their descendants (Ray's agents and workers rename themselves)."""
-    import psutil
-
-    found = {}
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        try:
-            if p.pid != os.getpid() and any(temp_dir in a for a in (p.info["cmdline"] or [])):
-                found[p.pid] = p
-                for c in p.children(recursive=True):
-                    found[c.pid] = c
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            pass
-    return list(found.values())
-
-
-@pytest.fixture(scope="module")
-def cluster():
-    """A head node (2 CPUs) and a second node (1 CPU) on 127.0.0.1, in a temp dir of their own.
-    Torn down by stopping exactly the processes of this cluster (`ray stop` would stop every
-    Ray cluster of the machine's user)."""
-    import psutil
-
-    temp_dir = tempfile.mkdtemp(prefix="fr", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
-    port = _free_port()
-    env = _env()
-    common = ["--node-ip-address", "127.0.0.1", "--disable-usage-stats", "--object-store-memory", str(80 << 20)]
-    head = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--num-cpus", "2", "--port", str(port),
-            "--temp-dir", temp_dir, "--include-dashboard=false"] + common
-    try:
-        subprocess.run(head, env=env, check=True, capture_output=True, timeout=120)
-        node = [sys.executable, "-m", "ray.scripts.scripts", "start", "--address", f"127.0.0.1:{port}", "--num-cpus", "1",
-                "--temp-dir", temp_dir] + common
-        subprocess.run(node, env=env, check=True, capture_output=True, timeout=120)
-        yield {"address": f"127.0.0.1:{port}", "temp_dir": temp_dir, "env": env}
-    finally:
-        if ray.is_initialized():
-            ray.shutdown()
-        procs = _cluster_procs(temp_dir)
-        for p in procs:
-            try:
-                p.terminate()
-            except psutil.NoSuchProcess:
-                pass
-        _, alive = psutil.wait_procs(procs, timeout=4)
-        for p in alive:
-            p.kill()
-        psutil.wait_procs(alive, timeout=4)
-        __import__("shutil").rmtree(temp_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
@@ -131,23 +62,11 @@ def _render_args(scene: Path, out: str, views=VIEWS, width=W, height=H) -> list[
             "--height", str(height), "--min-dist", "0.12", "--max-dist", "0.3", "--no-sheet"]
 
 
-@pytest.fixture(scope="module")
-def driver(cluster):
-    """This process connected to the test cluster as a Ray driver (one job for the tests below)."""
-    from flope.cluster import RayOptions, connect
-
-    try:
-        connect(RayOptions(address=cluster["address"]))
-        yield RayOptions(address=cluster["address"])
-    finally:
-        ray.shutdown()
-
-
-def test_ray_render_labels_match_the_plain_render_byte_for_byte(cluster, scene, plain, tmp_path):
+def test_ray_render_labels_match_the_plain_render_byte_for_byte(ray_cluster, scene, plain, tmp_path):
     """`flope render --ray` on the two-node cluster named by RAY_ADDRESS: the same labels, byte
     for byte, and the same image files as the render on one machine."""
     out = tmp_path / "ray_ds"
-    env = dict(cluster["env"], RAY_ADDRESS=cluster["address"])
+    env = dict(ray_cluster["env"], RAY_ADDRESS=ray_cluster["address"])
     r = _flope(_render_args(scene, str(out)) + ["--ray"], env)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads(r.stdout[r.stdout.index("{"):])
@@ -157,13 +76,13 @@ def test_ray_render_labels_match_the_plain_render_byte_for_byte(cluster, scene, 
         assert (out / f.relative_to(plain)).read_bytes() == f.read_bytes()
 
 
-def test_ray_render_to_a_file_uri(driver, scene, plain, tmp_path):
+def test_ray_render_to_a_file_uri(ray_driver, scene, plain, tmp_path):
     """To a file:// URI the tasks upload each view (part file last) and the driver the label
     files: the same labels; a second run finds every view there and renders none."""
     from flope.cluster import render_dataset_ray
 
     remote = tmp_path / "remote"
-    s = render_dataset_ray(scene, f"file://{remote}", _cfg(), options=driver)
+    s = render_dataset_ray(scene, f"file://{remote}", _cfg(), options=ray_driver)
     assert s["rendered"] == VIEWS and s["out"] == f"file://{remote}"
     for name in LABELS:
         assert (remote / "synth/000000" / name).read_bytes() == (plain / "synth/000000" / name).read_bytes()
@@ -173,7 +92,7 @@ def test_ray_render_to_a_file_uri(driver, scene, plain, tmp_path):
         assert (remote / f.relative_to(plain)).read_bytes() == f.read_bytes()
     # a view whose image went missing is rendered again, the others are kept
     (remote / "synth/000000/depth/000002.png").unlink()
-    s = render_dataset_ray(scene, f"file://{remote}", _cfg(), options=driver)
+    s = render_dataset_ray(scene, f"file://{remote}", _cfg(), options=ray_driver)
     assert (s["reused"], s["rendered"]) == (VIEWS - 1, 1)
     assert (remote / "synth/000000/depth/000002.png").read_bytes() == (plain / "synth/000000/depth/000002.png").read_bytes()
 
@@ -189,26 +108,26 @@ def crash_on_first_try(scene, cfg, views, root, dest_uri, threads, key):
     return render_shard(scene, cfg, views, root, dest_uri, threads, key)
 
 
-def test_a_worker_that_dies_is_retried_and_the_dataset_is_complete(driver, scene, plain, tmp_path):
+def test_a_worker_that_dies_is_retried_and_the_dataset_is_complete(ray_driver, scene, plain, tmp_path):
     from dataclasses import replace
 
     from flope.cluster import render_dataset_ray
 
     out = tmp_path / "ds"
-    s = render_dataset_ray(scene, out, _cfg(), options=replace(driver, views_per_task=2), task=crash_on_first_try)
+    s = render_dataset_ray(scene, out, _cfg(), options=replace(ray_driver, views_per_task=2), task=crash_on_first_try)
     assert (tmp_path / "worker-died").exists()  # the first try of view 0's task did die
     assert s["rendered"] == VIEWS
     _same_labels(plain, out)
     # without retries the lost task fails the render with one line, and the finished views stay
     out2 = tmp_path / "again" / "ds"
     with pytest.raises(FlopeError, match=r"a render task failed .*run the same command again to resume"):
-        render_dataset_ray(scene, out2, _cfg(), options=replace(driver, views_per_task=2, max_retries=0),
+        render_dataset_ray(scene, out2, _cfg(), options=replace(ray_driver, views_per_task=2, max_retries=0),
                            task=crash_on_first_try)
     assert (tmp_path / "again" / "worker-died").exists()
 
 
 @pytest.mark.slow  # about a minute on 2 shared cores: a CLI driver started, killed, the render resumed
-def test_a_stopped_driver_resumes(cluster, driver, scene, tmp_path):
+def test_a_stopped_driver_resumes(ray_cluster, ray_driver, scene, tmp_path):
     """The driver (`flope render --ray --ray-address`) is killed once a few views are done; the
     same render finishes the dataset, keeping the views done before, with the labels of a plain
     render."""
@@ -216,8 +135,8 @@ def test_a_stopped_driver_resumes(cluster, driver, scene, tmp_path):
 
     views, width, height = 16, 240, 180
     out = tmp_path / "ds"
-    args = _render_args(scene, str(out), views, width, height) + ["--ray", "--ray-address", cluster["address"]]
-    proc = subprocess.Popen([sys.executable, "-m", "flope.cli", *args], env=cluster["env"],
+    args = _render_args(scene, str(out), views, width, height) + ["--ray", "--ray-address", ray_cluster["address"]]
+    proc = subprocess.Popen([sys.executable, "-m", "flope.cli", *args], env=ray_cluster["env"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     parts = out / "synth/000000/.parts"
     t0 = time.monotonic()
@@ -228,7 +147,7 @@ def test_a_stopped_driver_resumes(cluster, driver, scene, tmp_path):
     done_before = len(list(parts.glob("*.json")))
     assert 2 <= done_before < views, done_before
     assert json.loads((out / "flope_dataset.json").read_text())["complete"] is False
-    s = render_dataset_ray(scene, out, _cfg(views, width, height), options=driver)
+    s = render_dataset_ray(scene, out, _cfg(views, width, height), options=ray_driver)
     assert s["reused"] >= done_before - 3 and s["reused"] + s["rendered"] == views and s["rendered"] > 0
     ref = tmp_path / "plain"
     render_dataset(scene, ref, _cfg(views, width, height))
@@ -286,7 +205,7 @@ def test_memory_store_uploads_whole_files_and_lists_sizes(tmp_path):
     fsspec.filesystem("memory").rm("/bucket", recursive=True)
 
 
-def test_fit_render_stage_through_ray(driver, scene, tmp_path):
+def test_fit_render_stage_through_ray(ray_driver, scene, tmp_path):
     """`flope fit --ray`: the fit's render stage through a RayRunner writes the same sets, label
     for label, as on this machine, and counts the cluster's task slots as its workers."""
     from dataclasses import replace
@@ -302,7 +221,7 @@ def test_fit_render_stage_through_ray(driver, scene, tmp_path):
     cfg = replace(base, render=replace(base.render, width=W, height=H, workers=1, probe_views=2, train_views=3,
                                        val_views=2, test_views=2))
     results = {}
-    for name, runner in (("local", None), ("ray", RayRunner(driver))):
+    for name, runner in (("local", None), ("ray", RayRunner(ray_driver))):
         st = FitState.open(tmp_path / name, fit_args(scene, None, cfg), "flope fit")
         st.begin("render", 60.0)
         _, results[name] = run_render_stage(st, scene, None, cfg, 60.0, FitProgress(), runner=runner)

@@ -66,7 +66,7 @@ def resolve_device(device: str) -> str:
     return "cuda" if (device == "cuda" or (device == "auto" and has)) else "cpu"
 
 
-def _check_scene(scene: Path, option: str, out: Path) -> Path:
+def check_scene(scene: Path, option: str, out: Path) -> Path:
     from ..scene.scene import GAUSSIANS_FILE
 
     if not (scene / GAUSSIANS_FILE).is_file():
@@ -100,21 +100,23 @@ _RUNNERS = {"render": run_render, "detector": run_detector, "tune": run_tune, "v
 
 def fit(scene: str | Path, out: str | Path, config: Optional[FitConfig] = None, test_scene: str | Path | None = None,
         progress: Optional[FitProgress] = None, overwrite: bool = False, command: Optional[str] = None,
-        render_runner=None) -> dict:
+        render_runner=None, threads: Optional[int] = None) -> dict:
     """Train every model of the plant in the scene folder ``scene`` into the model folder ``out``
     (see the module doc). Returns the report: ``out``, ``models_json``, ``budget_s``, ``seconds``
     and per stage ``name``, ``planned_s``, ``seconds``, ``skipped`` (finished by an earlier run)
     and ``key`` (its key figure); ``metrics`` as in models.json. ``render_runner``: how the render
     stage runs its views (:func:`flope.dataset.render_dataset`'s ``runner``, e.g. a
-    :class:`flope.cluster.RayRunner`); the renders are the same either way."""
+    :class:`flope.cluster.RayRunner`); the renders are the same either way. ``threads``: CPU
+    threads of the networks when ``config.threads`` is 0 (None: the CPU count, at most 8; a Ray
+    task passes the CPUs it was given)."""
     config = config or FitConfig()
     config.validate()
     progress = progress or FitProgress()
     scene, out = Path(scene), Path(out)
-    _check_scene(scene, "SCENE", out)
-    test_scene = _check_scene(Path(test_scene), "--test-scene", out) if test_scene is not None else None
+    check_scene(scene, "SCENE", out)
+    test_scene = check_scene(Path(test_scene), "--test-scene", out) if test_scene is not None else None
     device = resolve_device(config.device)
-    threads = config.threads or max(1, min(8, os.cpu_count() or 1))
+    threads = config.threads or threads or max(1, min(8, os.cpu_count() or 1))
     command = command or f"flope.fit.fit({str(scene)!r}, {str(out)!r})"
     state = FitState.open(out, fit_args(scene, test_scene, config), command, overwrite=overwrite)
     run = FitRun(state, scene, test_scene, config, device, threads, command, progress, render_runner)
