@@ -1,7 +1,7 @@
 """``flope fit A B C --out OUT``: several plants into ``OUT/<name>``, one after another through the
 CLI and as Ray tasks on the real two-node test cluster (``conftest.ray_driver``): real smoke fits,
 both tasks at once, a worker lost after a plant's render resumed from its fit.json, a re-run that
-skips every stage, and the checks made before anything runs."""
+skips every stage, what each task asks of the cluster, and the checks made before anything runs."""
 
 from __future__ import annotations
 
@@ -163,3 +163,22 @@ def test_a_ray_rerun_skips_every_finished_stage(fitted_on_ray, ray_driver, plant
     assert any(ln.startswith("alpha: done in ") and f"{len(STAGES)} stage(s) finished by an earlier run" in ln
                for ln in lines), lines
     assert lines[-1].startswith("[2/3 plants done, 1 failed, ")
+
+
+def test_what_each_fit_task_asks_of_the_test_cluster(ray_driver, plants, tmp_path):
+    """2 + 1 CPUs, no GPU: an even share of the CPUs per plant, no GPU asked for, and the
+    requests the cluster cannot meet refused in one line before any task starts."""
+    import ray
+
+    from flope.cluster import fit_plants_ray
+    from flope.cluster.ray_fit import task_resources
+
+    assert task_resources(ray, replace(_cfg(), threads=0), 2) == (1, 0, 3)
+    assert task_resources(ray, replace(_cfg(), threads=0, device="auto"), 1) == (2, 0, 1)
+    assert task_resources(ray, replace(_cfg(), threads=2), 2) == (2, 0, 1)
+    out = tmp_path / "models"
+    with pytest.raises(FlopeError, match=r"--device cuda: the Ray cluster has no GPU"):
+        fit_plants_ray(plants, out, replace(_cfg(), device="cuda"), options=ray_driver)
+    with pytest.raises(FlopeError, match=r"threads: 3 CPUs per plant, but the largest node of the Ray cluster has 2"):
+        fit_plants_ray(plants, out, replace(_cfg(), threads=3), options=ray_driver)
+    assert not out.exists()
