@@ -23,14 +23,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from flope.fit.progress import FitProgress  # noqa: E402
-from flope.geometry import d405_color_camera  # noqa: E402
 from flope.reconstruct.run import ReconstructConfig, reconstruct  # noqa: E402
-from flope.testing.capture import plant_centre, render_capture, sweep_poses, write_recording  # noqa: E402
+from flope.testing.capture import capture_sweep  # noqa: E402
 
 
 class Log(FitProgress):
@@ -44,21 +41,7 @@ class Log(FitProgress):
 def capture(out: Path, views: int, width: int, height: int, seed: int) -> tuple[Path, dict]:
     from flope.plant import make_default_plant
 
-    rec = out / "capture"
-    info_path = out / "capture.json"
-    if info_path.is_file():
-        return rec, json.loads(info_path.read_text())
-    t0 = time.perf_counter()
-    scene = make_default_plant(seed)
-    cam = d405_color_camera(width, height)
-    poses = sweep_poses(plant_centre(scene), views, radius_m=0.75, height_m=0.2, height_wave_m=0.12)
-    t1 = time.perf_counter()
-    rgbs, depths = render_capture(scene, poses, cam, depth_noise=True, seed=seed)
-    write_recording(rec, rgbs, depths, cam, poses, depth_scale=0.0001)
-    info = {"views": views, "width": width, "height": height, "plant_s": t1 - t0, "render_s": time.perf_counter() - t1,
-            "valid_depth_fraction": float(np.mean([np.mean(d > 0) for d in depths]))}
-    info_path.write_text(json.dumps(info))
-    return rec, info
+    return capture_sweep(lambda: make_default_plant(seed), out, views, width, height, seed)
 
 
 def main() -> None:

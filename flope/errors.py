@@ -28,5 +28,9 @@ class OutputExistsError(FlopeError, FileExistsError):
     """Refusal to overwrite a non-empty output without ``--overwrite`` / ``--resume``."""
 
 
+class TooFewSamplesError(FlopeError, ValueError):
+    """A network cannot be trained on what the data gave (no samples, or samples of one class)."""
+
+
 class FlopeWarning(UserWarning):
     """Input that flope reads but that is probably a mistake (``"<file>: <field>: <problem>"``)."""

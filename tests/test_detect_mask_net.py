@@ -103,6 +103,10 @@ def test_short_real_training_and_the_detector_redrawing_its_masks(rendered):
     assert s["Y"].reshape(n, -1).max(1).min() == 255                     # every target holds its flower
     net, hist = train_mask_net(s, cfg, epochs=2, batch=16, val=s, log=None)
     assert not net.training and len(hist) == 2 and hist[1]["loss"] < hist[0]["loss"]
+    from flope.errors import TooFewSamplesError
+
+    with pytest.raises(TooFewSamplesError, match="no training samples"):   # a fit goes without the mask net
+        train_mask_net({**s, "X": s["X"][:0], "Y": s["Y"][:0]}, cfg, epochs=1, log=None)
     assert 0.0 <= hist[-1]["val_dice"] <= 1.0
     mn = FlowerMaskNet(net, cfg)
     view = BopDataset(rendered)[0]

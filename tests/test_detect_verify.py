@@ -145,8 +145,10 @@ def test_short_real_training_run_and_threshold(rendered, tmp_path):
     assert t["best_threshold"] in by and t["views"] == 2 and t["true_flowers"] > 0
     p = save_verifier(net, VerifierConfig(width=8, threshold=t["best_threshold"]), tmp_path / "v.pt")
     assert FlowerVerifier.load(p).config.threshold == t["best_threshold"]
-    with pytest.raises(ValueError, match="both"):
-        train_verifier({**s, "Y": np.ones(n, bool)}, cfg, epochs=1, log=None)
+    from flope.errors import TooFewSamplesError
+
+    with pytest.raises(TooFewSamplesError, match=f"both successful and false candidates, got {n} candidates, {n} successful"):
+        train_verifier({**s, "Y": np.ones(n, bool)}, cfg, epochs=1, log=None)   # a fit goes without the verifier
 
 
 @pytest.mark.slow

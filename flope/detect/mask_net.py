@@ -34,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import FormatError
+from ..errors import FormatError, TooFewSamplesError
 from ..io_utils import write_bytes_atomic
 from ._util import load_onnx_only_stage, read_stage_checkpoint, stage_onnx_session, torch_available, write_stage_sidecar
 from .types import Detections
@@ -352,7 +352,7 @@ def train_mask_net(samples: dict, config: MaskNetConfig = MaskNetConfig(), epoch
     rng = np.random.default_rng(seed)
     X, Y = samples["X"], samples["Y"]
     if len(X) == 0:
-        raise ValueError("no training samples (did the detector keep any matched detection?)")
+        raise TooFewSamplesError("no training samples (did the detector keep any matched detection?)")
     net = make_mask_net(config.width)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(X) / batch))

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from ..errors import TooFewSamplesError
 from ..geometry.camera import REF_WIDTH_PX
 from .types import Detections
 from .verify import (N_FEATURES, FlowerVerifier, VerifierConfig, _to_tensor, _torch, crop_frames,
@@ -130,7 +131,8 @@ def train_verifier(samples: dict, config: VerifierConfig = VerifierConfig(), epo
     rng = np.random.default_rng(seed)
     Y = torch.from_numpy(np.asarray(samples["Y"], np.float32))
     if len(Y) == 0 or bool((Y == Y[0]).all()):
-        raise ValueError("verifier samples need both successful and false candidates")
+        raise TooFewSamplesError(f"verifier samples need both successful and false candidates, got {len(Y)} "
+                                 f"candidates, {int(Y.sum())} successful")
     X = _to_tensor(np.asarray(samples["X"], np.uint8))
     Fe = torch.from_numpy(np.asarray(samples["F"], np.float32))
     head = bool(config.center_head)

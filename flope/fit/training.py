@@ -12,6 +12,7 @@ import shutil
 import time
 from pathlib import Path
 
+from ..errors import TooFewSamplesError
 from ..io_utils import atomic_path, read_json
 from ..models import DEFAULT_MODELS_DIR
 from .renders import set_folder
@@ -133,15 +134,25 @@ def run_tune(run, planned_s: float):
 
 
 # ----------------------------------------------------------------------------- second stages
+def _not_trained(run, name: str, e: Exception):
+    """A second stage the training render cannot teach (the student found no flower there, or
+    nothing else): no network, its figures None, so the folder goes without it."""
+    run.progress.log(f"{name}: not trained ({e}); the model folder goes without it")
+    return [], {"not_trained": str(e)}, f"not trained: {e}"
+
+
 def run_verifier(run, planned_s: float):
     from ..detect.workflows import fit_verifier
 
     v = run.config.verifier
     out = fresh_dir(run.state.work / "verifier")
-    r = fit_verifier(set_folder(run.state.work, "train"), set_folder(run.state.work, "val"), out,
-                     detector_weights=tuned_detector(run), max_views=v.max_views, epochs=v.epochs,
-                     seed=run.config.seed, candidate_conf=v.candidate_conf, threads=run.threads, overwrite=True,
-                     command=run.command, log=run.progress.log, progress=run.progress.task)
+    try:
+        r = fit_verifier(set_folder(run.state.work, "train"), set_folder(run.state.work, "val"), out,
+                         detector_weights=tuned_detector(run), max_views=v.max_views, epochs=v.epochs,
+                         seed=run.config.seed, candidate_conf=v.candidate_conf, threads=run.threads, overwrite=True,
+                         command=run.command, log=run.progress.log, progress=run.progress.task)
+    except TooFewSamplesError as e:
+        return _not_trained(run, "verifier", e)
     at = r["validation"]["by_threshold"][r["threshold"]]
     alone = r["validation"]["student_only"]
     result = {"threshold": _rnd(r["threshold"]), "f1": _rnd(at["f1"]), "success_pct": _rnd(100 * at["success_rate"], 2),
@@ -157,10 +168,13 @@ def run_mask_net(run, planned_s: float):
 
     m = run.config.mask_net
     out = fresh_dir(run.state.work / "masknet")
-    r = fit_mask_net(set_folder(run.state.work, "train"), set_folder(run.state.work, "val"), out,
-                     detector_weights=tuned_detector(run), max_views=m.max_views, max_samples=m.max_samples,
-                     epochs=m.epochs, seed=run.config.seed, threads=run.threads, overwrite=True, command=run.command,
-                     log=run.progress.log, progress=run.progress.task)
+    try:
+        r = fit_mask_net(set_folder(run.state.work, "train"), set_folder(run.state.work, "val"), out,
+                         detector_weights=tuned_detector(run), max_views=m.max_views, max_samples=m.max_samples,
+                         epochs=m.epochs, seed=run.config.seed, threads=run.threads, overwrite=True,
+                         command=run.command, log=run.progress.log, progress=run.progress.task)
+    except TooFewSamplesError as e:
+        return _not_trained(run, "mask net", e)
     v = r["validation"]
     result = {"crop_dice": _rnd(v["crop_dice"]), "crop_dice_input": _rnd(v["crop_dice_input"]), "samples": r["samples"],
               "validation_samples": r["validation_samples"]}

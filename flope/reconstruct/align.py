@@ -203,7 +203,8 @@ def truth_report(world_from_camera: np.ndarray, true_world_from_camera: np.ndarr
     """Camera pose errors of the reconstruction against true poses (same frames, both metric
     and z up): after the best similarity (the SfM trajectory's shape), and after the best rigid
     transform (shape and metric scale together); ``scale_error`` = |s - 1| of that similarity,
-    ``up_error_deg`` the angle between the two z axes (gravity)."""
+    ``up_error_deg`` the angle between the two z axes (gravity); ``truth_from_world`` that
+    similarity (4×4, the reconstruction's world -> the true poses' frame)."""
     sim = pose_errors_after_alignment(world_from_camera, true_world_from_camera, with_scale=True)
     rig = pose_errors_after_alignment(world_from_camera, true_world_from_camera, with_scale=False)
 
@@ -214,4 +215,4 @@ def truth_report(world_from_camera: np.ndarray, true_world_from_camera: np.ndarr
 
     return {"cameras": int(len(world_from_camera)), "after_similarity": stats(sim), "after_rigid": stats(rig),
             "scale_error": abs(sim["scale"] - 1.0), "scale_truth_over_estimate": sim["scale"],
-            "up_error_deg": sim["up_deg"]}
+            "up_error_deg": sim["up_deg"], "truth_from_world": np.asarray(sim["true_from_est"]).tolist()}

@@ -5,6 +5,7 @@ FloPE recording folder (rgb/, depth/, pose/, intrinsics.yaml; :mod:`flope.source
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -78,3 +79,39 @@ def write_recording(folder: Path, rgbs: list[np.ndarray], depths: list[np.ndarra
     (folder / "intrinsics.yaml").write_text(f"fx: {camera.fx}\nfy: {camera.fy}\ncx: {camera.cx}\ncy: {camera.cy}\n"
                                             f"w: {camera.width}\nh: {camera.height}\n")
     return folder
+
+
+def capture_sweep(scene: "Scene | Callable[[], Scene]", out: Path, views: int, width: int, height: int, seed: int = 0,
+                  depth_noise: bool = True, radius_m: float = 0.75, height_m: float = 0.2,
+                  height_wave_m: float = 0.12, depth_scale: float = 0.0001) -> tuple[Path, dict]:
+    """A recording folder ``out/capture`` of ``scene`` (or of what the callable ``scene`` makes,
+    called only when there is something to render, its seconds recorded as ``plant_s``) seen from a :func:`sweep_poses` arc of
+    ``views`` D405 colour cameras (``width`` × ``height``) around the plant's centre, with
+    D405 depth noise when ``depth_noise``; ``out/capture.json`` records the sizes and seconds
+    and marks it complete (a second call with it present renders nothing). Returns the
+    recording folder and that record."""
+    import json
+    import time
+
+    from ..geometry import d405_color_camera
+    from ..io_utils import write_json_atomic
+
+    out = Path(out)
+    rec, info_path = out / "capture", out / "capture.json"
+    if info_path.is_file():
+        return rec, json.loads(info_path.read_text())
+    t0 = time.perf_counter()
+    plant_s = None
+    if callable(scene):
+        scene = scene()
+        plant_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+    cam = d405_color_camera(width, height)
+    poses = sweep_poses(plant_centre(scene), views, radius_m=radius_m, height_m=height_m, height_wave_m=height_wave_m)
+    rgbs, depths = render_capture(scene, poses, cam, depth_noise=depth_noise, seed=seed)
+    write_recording(rec, rgbs, depths, cam, poses, depth_scale=depth_scale)
+    info = {"views": views, "width": width, "height": height, "radius_m": radius_m, "depth_noise": depth_noise,
+            "depth_scale": depth_scale, "plant_s": plant_s, "render_s": time.perf_counter() - t0,
+            "valid_depth_fraction": float(np.mean([np.mean(d > 0) for d in depths]))}
+    write_json_atomic(info_path, info)
+    return rec, info
