@@ -64,8 +64,9 @@ class Steps:
     def __init__(self, out: Path, args: dict):
         self.path = out / "pipeline.json"
         self.obj = read_json(self.path) if self.path.is_file() else {"args": args, "steps": {}}
-        old = {k: v for k, v in self.obj["args"].items() if k != "json"}
-        diff = [k for k in sorted(set(old) | set(args)) if k != "json" and old.get(k) != args.get(k)]
+        free = ("json", "out")   # where the summary goes, and OUT itself (however it is spelt)
+        old = self.obj["args"]
+        diff = [k for k in sorted(set(old) | set(args)) if k not in free and old.get(k) != args.get(k)]
         if diff:
             raise SystemExit(f"error: {self.path}: --{diff[0].replace('_', '-')} differs from the run already in "
                              f"{out} ({old.get(diff[0])!r} there, {args.get(diff[0])!r} now); choose another --out")
