@@ -11,7 +11,9 @@ Scene: the embedded default plant. Measured in the same run, on the same views:
   writes;
 - ``after``: :func:`flope.dataset.render_job.render_views`: one render that also counts each
   flower's unoccluded pixels, the labels, and the depth model + writes on the writer thread while
-  the next view renders. Its whole-view time is the wall time of the views divided by their number.
+  the next view renders (the writer thread at nice 19, so it runs on what the render leaves idle;
+  the same at normal priority is shown beside it). Its whole-view time is the wall time of the
+  views divided by their number.
 
 Each round renders every view with each path (interleaved, so load on the machine hits all of
 them alike); the table shows the median over rounds of the per-round means.
@@ -151,6 +153,9 @@ def main() -> None:
             st = [parts[i]["time_stages_s"] for i in range(args.views)]
             r["after render (incl. flower counts)"] = statistics.fmean(s["render"] for s in st)
             r["after labels"] = statistics.fmean(s["labels"] for s in st)
+            t0 = time.perf_counter()
+            render_views(vr, list(enumerate(poses)), nice=0)
+            r["after, writer at normal priority"] = (time.perf_counter() - t0) / args.views
             r["after depth model (writer thread)"] = statistics.fmean(s["depth_model"] for s in st)
             r["after writes (writer thread)"] = statistics.fmean(s["writes"] for s in st)
             rounds.append(r)
@@ -168,7 +173,8 @@ def main() -> None:
             print(f"{k:<40} {med[k] * 1000:>9.1f}")
         print(f"{'after flower counts (inside render)':<40} {statistics.median(alone) * 1000:>9.1f}")
         print(f"whole view / rasterize (wall): before {med['before whole view'] / ras:.2f}x, "
-              f"after {med['after whole view'] / ras:.2f}x")
+              f"after {med['after whole view'] / ras:.2f}x (writer at normal priority: "
+              f"{med['after, writer at normal priority'] / ras:.2f}x)")
         cr = med["cpu rasterize"]
         print(f"CPU seconds per view (all threads): rasterize {cr:.3f}, before {med['cpu before']:.3f} "
               f"({med['cpu before'] / cr:.2f}x), after {med['cpu after']:.3f} ({med['cpu after'] / cr:.2f}x)")

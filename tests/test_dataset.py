@@ -251,3 +251,34 @@ def test_bilevel_mask_png_equals_the_whole_mask(width, height):
         assert img.mode == "1" and np.array_equal(np.asarray(img), whole)
     with pytest.raises(ValueError):
         encode_png_bilevel(height, width, width, 0, np.ones((1, 1), bool))
+
+
+def test_view_writer_thread_runs_at_lower_priority(tmp_path):
+    """The writer thread (and the file threads it starts) runs niced, so that the next view's
+    render keeps the cores; the caller's own priority is untouched."""
+    import os
+    import sys
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from flope.dataset.render_job import ViewRenderer, ViewWriter
+    from flope.scene import load_scene
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("per-thread nice values are Linux's")
+
+    def nice_here():
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    def nice_of_a_thread_started_here():
+        with ThreadPoolExecutor(1) as ex:
+            return ex.submit(nice_here).result()
+
+    vr = ViewRenderer(load_scene(write_toy_scene(tmp_path / "scene")), RenderConfig(views=1, seed=0, width=64, height=48),
+                      tmp_path / "out")
+    base = nice_here()
+    with ViewWriter(vr, nice=5) as w:
+        got = w._pool.submit(nice_here).result()
+        child = w._pool.submit(nice_of_a_thread_started_here).result()
+    assert got == min(19, base + 5) and child == got
+    assert nice_here() == base

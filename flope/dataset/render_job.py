@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import os
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
@@ -236,18 +237,37 @@ class ViewRenderer:
         return self.write(self.render(im_id, world_from_camera))
 
 
+# the writer thread's nice value (Linux: per thread): the next view's render keeps the cores it
+# can use, and the writer gets what the render leaves idle (its serial steps, the tail of each
+# parallel pass); when the render would use every core the writer still runs, more slowly
+WRITER_NICE = 19
+
+
+def _lower_priority(nice: int) -> None:
+    """Raise this thread's nice value by ``nice`` (threads it starts inherit it); a no-op where
+    the OS has no per-thread priority or refuses."""
+    if nice <= 0 or not hasattr(os, "setpriority") or not hasattr(threading, "get_native_id"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError:
+        pass
+
+
 class ViewWriter:
     """Runs :meth:`ViewRenderer.write` on one thread of its own, at most ``depth`` views queued
     (each holds its images in memory). ``submit`` renders on the caller's thread and returns a
     future of the part; leaving the ``with`` block waits for every write (an error in one is
     raised by its future's ``result()``)."""
 
-    def __init__(self, vr: ViewRenderer, depth: int = 2):
+    def __init__(self, vr: ViewRenderer, depth: int = 2, nice: int = WRITER_NICE):
         import threading
         from concurrent.futures import ThreadPoolExecutor
 
         self.vr = vr
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="flope-view-writer")
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="flope-view-writer", initializer=_lower_priority,
+                                        initargs=(nice,))
         self._slots = threading.BoundedSemaphore(max(1, depth))
 
     def submit(self, im_id: int, world_from_camera: np.ndarray):
@@ -271,7 +291,8 @@ class ViewWriter:
         self.close(cancel=exc_type is not None)
 
 
-def render_views(vr: ViewRenderer, views, on_done: Callable[[dict], None] | None = None) -> dict[int, dict]:
+def render_views(vr: ViewRenderer, views, on_done: Callable[[dict], None] | None = None,
+                 nice: int = WRITER_NICE) -> dict[int, dict]:
     """Render and write ``views`` (pairs (im_id, world_from_camera)) in order, each view's files
     written while the next one renders; returns {im_id: part}. ``on_done`` gets each part as its
     files are written."""
@@ -285,7 +306,7 @@ def render_views(vr: ViewRenderer, views, on_done: Callable[[dict], None] | None
             if on_done:
                 on_done(d)
 
-    with ViewWriter(vr) as w:
+    with ViewWriter(vr, nice=nice) as w:
         for im_id, pose in views:
             pending.append(w.submit(im_id, np.asarray(pose)))
             collect(False)
