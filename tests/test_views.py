@@ -124,7 +124,8 @@ def _simulate_depth_whole_image(depth_z_m, rng, config):
     smooth = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
     a = config.lowfreq_fraction
     noise = sigma * (np.sqrt(1 - a * a) * white + a * smooth)
-    out = np.where(valid, z + noise, 0.0).astype(np.float32)
+    with np.errstate(invalid="ignore"):  # inf depth: inf + noise where it is not kept anyway
+        out = np.where(valid, z + noise, 0.0).astype(np.float32)
     out[out < 0] = 0
     return out
 
