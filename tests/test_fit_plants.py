@@ -182,3 +182,22 @@ def test_what_each_fit_task_asks_of_the_test_cluster(ray_driver, plants, tmp_pat
     with pytest.raises(FlopeError, match=r"threads: 3 CPUs per plant, but the largest node of the Ray cluster has 2"):
         fit_plants_ray(plants, out, replace(_cfg(), threads=3), options=ray_driver)
     assert not out.exists()
+
+
+def test_one_plant_with_ray_is_one_task_into_its_own_folder(fitted_on_ray, ray_driver, plants):
+    """`flope fit SCENE --out OUT --ray`: the whole fit is one Ray task (not this process) whose
+    model folder is OUT itself; on a finished fit it resumes and skips every stage."""
+    import os
+
+    from flope.cluster import fit_plant_ray
+
+    out, _, _ = fitted_on_ray
+    folder = out / plants[0].name
+    before = (folder / "models.json").read_bytes()
+    lines: list[str] = []
+    report = fit_plant_ray(plants[0], folder, _cfg(), options=ray_driver, log=lines.append, poll_s=0.5)
+    assert not report.get("error"), report
+    assert report["task"]["pid"] != os.getpid() and Path(report["out"]).resolve() == folder.resolve()
+    assert all(s["skipped"] for s in report["stages"]) and (folder / "models.json").read_bytes() == before
+    assert not (folder / plants[0].name).exists()
+    assert lines[0] == "1 plant(s) as Ray tasks of 1 CPU(s), 3 at a time"

@@ -83,14 +83,41 @@ def fit_plants_ray(scenes: Sequence[str | Path], out_root: str | Path, config: O
     ``task`` that ran it. ``log``: the driver's progress lines (None: silent);
     ``render_on_cluster``: False renders each plant's views inside its own task; ``task``: the
     function each task runs (default :func:`fit_plant`, which a wrapper may call)."""
+    return fit_pairs_ray(plant_outs(scenes, out_root, test_scene), config, test_scene, options, overwrite, command,
+                         log, render_on_cluster, task, poll_s)
+
+
+def fit_plant_ray(scene: str | Path, out: str | Path, config: Optional[FitConfig] = None,
+                  test_scene: str | Path | None = None, options: Optional[RayOptions] = None,
+                  overwrite: bool = False, command: Optional[str] = None,
+                  log: Optional[Callable[[str], None]] = None, poll_s: float = 2.0) -> dict:
+    """One plant's whole fit as one Ray task into the model folder ``out`` (``flope fit SCENE
+    --out OUT --ray``): its renders as Ray tasks, its sample building and training in the task,
+    on a GPU node when the cluster has one. Returns the fit's report (``error`` for a user error)."""
+    from ..fit.run import check_scene
+
+    scene, out = Path(scene), Path(out)
+    check_scene(scene, "SCENE", out)
+    if test_scene is not None:
+        check_scene(Path(test_scene), "--test-scene", out)
+    return fit_pairs_ray([(scene, out)], config, test_scene, options, overwrite, command, log,
+                         poll_s=poll_s)[str(scene)]
+
+
+def fit_pairs_ray(pairs: list[tuple[Path, Path]], config: Optional[FitConfig] = None,
+                  test_scene: str | Path | None = None, options: Optional[RayOptions] = None,
+                  overwrite: bool = False, command: Optional[str] = None,
+                  log: Optional[Callable[[str], None]] = None, render_on_cluster: bool = True,
+                  task: Optional[Callable] = None, poll_s: float = 2.0) -> dict[str, dict]:
+    """The fit of each ``(scene, model folder)`` pair as a Ray task, in parallel; what
+    :func:`fit_plants_ray` and :func:`fit_plant_ray` run."""
     config = config or FitConfig()
     config.validate()
     options = options or RayOptions()
     options.validate()
-    pairs = plant_outs(scenes, out_root, test_scene)
     ray = connect(options)
     cpus, gpus, at_once = task_resources(ray, config, len(pairs))
-    command = command or f"flope.cluster.fit_plants_ray({[str(s) for s, _ in pairs]!r}, {str(out_root)!r})"
+    command = command or f"flope.cluster.fit_pairs_ray({[(str(s), str(o)) for s, o in pairs]!r})"
     log = log or (lambda line: None)
     watch = PlantsWatch(pairs, config.hours * 3600.0, at_once, log)
     log(f"{len(pairs)} plant(s) as Ray tasks of {cpus} CPU(s){' and 1 GPU' if gpus else ''}, {at_once} at a time")

@@ -45,7 +45,7 @@ def fit_command(scene: List[Path] = typer.Argument(..., help="Scene folder of th
                 seed: int = typer.Option(0, help="Seed of the training stages."),
                 config: Optional[Path] = typer.Option(None, help='JSON of other FitConfig fields to change, e.g. {"detector": {"imgsz": 640}}.'),
                 overwrite: bool = typer.Option(False, "--overwrite", help="Start again in an OUT that holds a fit with other arguments (removes only that fit's files)."),
-                ray: bool = typer.Option(False, "--ray", help="Use a Ray cluster (needs flope\\[ray]): with one scene its render stage's views run as Ray tasks; with several each plant's whole fit is a Ray task (on a GPU node when the cluster has GPUs). On the cluster of --ray-address or RAY_ADDRESS, else a local one; OUT must be a folder every node sees."),
+                ray: bool = typer.Option(False, "--ray", help="Use a Ray cluster (needs flope\\[ray]): each plant's whole fit is a Ray task (on a GPU node when the cluster has GPUs) and its renders' views are Ray tasks too. On the cluster of --ray-address or RAY_ADDRESS, else a local one; OUT must be a folder every node sees."),
                 ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --ray).")) -> None:
     """Train every model of a new plant (renders, detector, thresholds, verifier, mask net, PoseNet),
     evaluate Table I and write the model folder; a re-run resumes. Several scenes: one model
@@ -59,16 +59,20 @@ def fit_command(scene: List[Path] = typer.Argument(..., help="Scene folder of th
         raise FlopeError("--ray-address: needs --ray")
     if len(scene) > 1:
         return _fit_several(scene, out, cfg, test_scene, overwrite, ray, ray_address)
-    runner = None
     if ray:
         from .._optional import require
-        from ..cluster import RayOptions, RayRunner
+        from ..cluster import RayOptions, fit_plant_ray
 
         require("ray", "ray")
-        runner = RayRunner(RayOptions(address=ray_address))
-    with RichFitProgress(console) as progress:
-        report = fit(scene[0], out, cfg, test_scene=test_scene, progress=progress, overwrite=overwrite,
-                     command=command_line(), render_runner=runner)
+        report = fit_plant_ray(scene[0], out, cfg, test_scene=test_scene, options=RayOptions(address=ray_address),
+                               overwrite=overwrite, command=command_line(),
+                               log=lambda line: console.print(line, markup=False, highlight=False))
+        if report.get("error"):
+            raise FlopeError(report["error"])
+    else:
+        with RichFitProgress(console) as progress:
+            report = fit(scene[0], out, cfg, test_scene=test_scene, progress=progress, overwrite=overwrite,
+                         command=command_line())
     Console().print(stage_table(report))
     typer.echo(f"wrote {report['models_json']} (use it with --models {report['out']})")
 
