@@ -16,5 +16,5 @@ from .ray_fit import fit_plant_ray, fit_plants_ray
 from .ray_render import RayOptions, RayRunner, connect, render_dataset_ray, render_shard
 from .storage import RemoteOutput, is_uri, parse_output
 
-__all__ = ["RayOptions", "RayRunner", "connect", "fit_plant_ray", "fit_plants_ray", "render_dataset_ray", "render_shard", "RemoteOutput",
-           "is_uri", "parse_output"]
+__all__ = ["RayOptions", "RayRunner", "connect", "fit_plant_ray", "fit_plants_ray", "render_dataset_ray",
+           "render_shard", "RemoteOutput", "is_uri", "parse_output"]

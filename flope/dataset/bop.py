@@ -56,13 +56,8 @@ def write_rgb_jpg(path: Path, rgb_u8: np.ndarray, quality: int = 95) -> None:
 def write_png(path: Path, img: np.ndarray, compression: int = 1, rle: bool = False, bilevel: bool = False) -> None:
     """Lossless PNG, atomically. ``rle``: zlib's run-length strategy, fast for id maps;
     ``bilevel``: a 1-bit PNG for a 0/255 mask (cv2 reads it back as 0/255, PIL as bool)."""
-    params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
-    if bilevel:
-        params += [cv2.IMWRITE_PNG_BILEVEL, 1]
-    if rle:
-        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), img, params):
+        if not cv2.imwrite(str(tmp), img, _png_params(compression, rle=rle, bilevel=bilevel)):
             raise OSError(f"{path}: could not write PNG")
 
 

@@ -262,7 +262,6 @@ class ViewWriter:
     raised by its future's ``result()``)."""
 
     def __init__(self, vr: ViewRenderer, depth: int = 2, nice: int = WRITER_NICE):
-        import threading
         from concurrent.futures import ThreadPoolExecutor
 
         self.vr = vr
