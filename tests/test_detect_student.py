@@ -250,6 +250,13 @@ def test_tuned_threshold_is_stored_and_used(trained, synthetic_dataset, tmp_path
     assert FlowerDetector(ckpt, backend="torch", imgsz=96, conf=0.5, iou=0.7).conf == 0.5  # explicit wins
     assert FlowerDetector(ckpt, backend="torch", imgsz=96, iou=0.7).iou == 0.7
     assert load_checkpoint(ckpt)["meta"]["conf_chosen_by"] == "test"
+    # chosen at another input size: that size becomes the default, the training size is kept
+    train_imgsz = load_checkpoint(ckpt)["meta"]["imgsz"]
+    set_checkpoint_conf(ckpt, 0.3, "test", iou=0.4, imgsz=128)
+    set_checkpoint_conf(ckpt, 0.3, "test", iou=0.4, imgsz=160)
+    meta = load_checkpoint(ckpt)["meta"]
+    assert (meta["imgsz"], meta["train_imgsz"]) == (160, train_imgsz)
+    assert FlowerDetector(ckpt, backend="torch").imgsz == 160
 
 
 @pytest.mark.slow

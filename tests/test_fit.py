@@ -94,6 +94,25 @@ def test_config_json_changes_nested_fields_and_names_bad_ones(tmp_path):
         FitConfig.from_json({"render": {"val_seed": 100}})
 
 
+def test_tune_tries_larger_inputs_and_takes_the_smallest_near_the_best():
+    from types import SimpleNamespace
+
+    from flope.fit.training import pick_size, tune_sizes
+
+    assert tune_sizes(SimpleNamespace(config=FitConfig())) == [576, 704, 832]
+    cfg = FitConfig.from_json({"detector": {"imgsz": 640}, "tune": {"imgsz_steps": 1, "imgsz_step": 64}})
+    assert tune_sizes(SimpleNamespace(config=cfg)) == [640, 704]
+    assert tune_sizes(SimpleNamespace(config=FitConfig.from_json({"tune": {"imgsz_steps": 0}}))) == [576]
+    f1 = {576: {"f1": 0.910}, 704: {"f1": 0.930}, 832: {"f1": 0.933}}
+    assert pick_size(f1, 0.005) == 704          # 832 is not worth its cost
+    assert pick_size(f1, 0.0) == 832
+    assert pick_size(f1, 0.05) == 576
+    for bad, field in (({"imgsz_step": 100}, "tune.imgsz_step"), ({"imgsz_steps": -1}, "tune.imgsz_steps"),
+                       ({"imgsz_steps": 40}, "tune.imgsz_steps"), ({"imgsz_f1_margin": 1.0}, "tune.imgsz_f1_margin")):
+        with pytest.raises(FlopeError, match=field.replace(".", r"\.")):
+            FitConfig.from_json({"tune": bad})
+
+
 def test_cli_config_may_not_set_what_options_set(tmp_path):
     from flope.fit.cli import load_config
 
@@ -310,6 +329,18 @@ def test_fit_end_to_end_killed_resumed_refused(tmp_path):
     d = val["detector"]
     assert d["chosen"] == ("fit" if d["fit_f1"] >= d["committed_f1"] else "committed")
     assert d["f1"] == max(d["fit_f1"], d["committed_f1"])
+    # the fitted student was tuned at its training size and one larger (the smoke config); the
+    # size kept is the one chosen, stored in its checkpoint and the folder
+    by = {int(k): v for k, v in d["by_imgsz"].items()}
+    assert set(by) == {160, 224} and all(v["ms_per_view"] > 0 for v in by.values())
+    from flope.detect.checkpoint import load_checkpoint
+    from flope.fit.training import pick_size
+
+    meta = load_checkpoint(out / "detector.pt")["meta"]
+    assert folder.detector.params["imgsz"] == d["imgsz"] == meta["imgsz"]
+    if d["chosen"] == "fit":
+        assert d["imgsz"] == pick_size(by, FitConfig().tune.imgsz_f1_margin) and meta["train_imgsz"] == 160
+        assert d["fit_f1"] == by[d["imgsz"]]["f1"]
     assert {"fit", "without_fit"} <= set(m["table1_test"])
     assert m["table1_test"]["fit"]["student"]["n_views"] == 2
     # the estimator settings: the candidate with the lowest validation rotation error, in the folder

@@ -400,10 +400,12 @@ def tune_confidence(dataset, detector, confs=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0
             "dataset": rep["dataset"], "views": rep["views"]}
 
 
-def set_checkpoint_conf(path, conf: float, how: str, iou: float | None = None) -> None:
-    """Store the score threshold ``conf`` (with ``iou``: also the NMS IoU threshold) and how it
-    was chosen in a flope detector checkpoint's meta (atomic rewrite of ``path``). The file is
-    read and validated by :func:`~flope.detect.checkpoint.load_checkpoint` first."""
+def set_checkpoint_conf(path, conf: float, how: str, iou: float | None = None, imgsz: int | None = None) -> None:
+    """Store the score threshold ``conf`` (with ``iou``: also the NMS IoU threshold; with
+    ``imgsz``: the input size they were chosen at, which becomes the detector's default, the
+    training size kept as ``train_imgsz``) and how it was chosen in a flope detector
+    checkpoint's meta (atomic rewrite of ``path``). The file is read and validated by
+    :func:`~flope.detect.checkpoint.load_checkpoint` first."""
     import torch
 
     from ..io_utils import atomic_path
@@ -413,6 +415,10 @@ def set_checkpoint_conf(path, conf: float, how: str, iou: float | None = None) -
     ckpt["meta"]["conf"] = float(conf)
     if iou is not None:
         ckpt["meta"]["iou"] = float(iou)
+    if imgsz is not None:
+        if "imgsz" in ckpt["meta"]:
+            ckpt["meta"].setdefault("train_imgsz", ckpt["meta"]["imgsz"])
+        ckpt["meta"]["imgsz"] = int(imgsz)
     ckpt["meta"]["conf_chosen_by"] = str(how)
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(ckpt, tmp)

@@ -203,6 +203,7 @@ def tune_student_thresholds(dataset, weights: Path, *, backend: str = "onnx", im
     """Pick the student's own score and NMS IoU thresholds (verifier and mask net off) by
     detection F1 on ``dataset`` (a validation render of the TRAINING plant) and store them in
     the checkpoint ``weights``, which must lie outside the installed package (tune a copy).
+    ``imgsz`` given: they are chosen at that input size, which is stored with them.
     Returns :func:`~flope.detect.evaluate.tune_confidence`'s report."""
     from .detector import FlowerDetector
     from .evaluate import VisibilityRule, set_checkpoint_conf, tune_confidence
@@ -217,5 +218,6 @@ def tune_student_thresholds(dataset, weights: Path, *, backend: str = "onnx", im
     rule = VisibilityRule(min_visib_fract=min_visib, min_px=min_px)
     t = tune_confidence(dataset, det, ious=ious, rule=rule, success_px=success_px, max_views=max_views)
     set_checkpoint_conf(det.weights, t["best_conf"],
-                        f"flope eval detector {dataset} --tune-conf (F1 over {t['views']} views)", iou=t["best_iou"])
+                        f"flope eval detector {dataset} --tune-conf (F1 over {t['views']} views)", iou=t["best_iou"],
+                        imgsz=imgsz)
     return t

@@ -47,11 +47,11 @@ class RenderSetsConfig:
 class BudgetConfig:
     render: float = 0.17             # share of --hours for rendering the three sets
     detector: float = 0.35           # share for the student detector's training
-    tune: float = 0.02               # share for its score / NMS thresholds
+    tune: float = 0.04               # share for its input size and score / NMS thresholds
     verifier: float = 0.10           # share for the verifier
     mask_net: float = 0.06           # share for the mask net
     posenet: float = 0.18            # share for PoseNet
-    eval: float = 0.12               # share for Table I (new models and the committed ones)
+    eval: float = 0.10               # share for Table I (new models and the committed ones)
 
     def shares(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
@@ -59,7 +59,7 @@ class BudgetConfig:
 
 @dataclass
 class DetectorFitConfig:
-    imgsz: int = 576                 # training and inference image size (long side), px
+    imgsz: int = 576                 # training image size (long side), px; the tune stage picks the inference size
     batch: int = 0                   # images per batch (0: 8 on CPU, 32 on CUDA)
     epochs: Optional[int] = None     # fixed epochs (None: as many as the budget allows, Ultralytics time=)
     train_fraction_of_budget: float = 0.85  # share of the stage's seconds given to Ultralytics' time=
@@ -76,6 +76,9 @@ class DetectorFitConfig:
 @dataclass
 class TuneFitConfig:
     max_views: Optional[int] = None  # validation views the thresholds are chosen on (None: all)
+    imgsz_steps: int = 2             # inference sizes tried above the training size (0: that size only)
+    imgsz_step: int = 128            # px between the sizes tried: 576, 704, 832 for the default
+    imgsz_f1_margin: float = 0.005   # a larger (slower) size is taken only when its F1 beats the smaller ones' by this
 
 
 @dataclass
@@ -136,6 +139,7 @@ class FitConfig:
                                            min_test_views=2),
                    detector=DetectorFitConfig(imgsz=160, batch=4, epochs=1, cache=False, loader_workers=0,
                                               close_mosaic=0),
+                   tune=TuneFitConfig(imgsz_steps=1, imgsz_step=64),
                    verifier=VerifierFitConfig(epochs=1), mask_net=MaskNetFitConfig(epochs=1),
                    posenet=PoseNetFitConfig(epochs=1, batch=16))
 
@@ -175,6 +179,14 @@ class FitConfig:
         d = self.detector
         if not 32 <= d.imgsz <= 4096 or d.imgsz % 32:
             bad("detector.imgsz", f"must be a multiple of 32 in 32..4096, got {d.imgsz}")
+        t = self.tune
+        if t.imgsz_steps < 0 or (t.imgsz_steps and (t.imgsz_step < 32 or t.imgsz_step % 32)):
+            bad("tune.imgsz_step" if t.imgsz_steps >= 0 else "tune.imgsz_steps",
+                f"needs imgsz_steps >= 0 and imgsz_step a positive multiple of 32, got {t.imgsz_steps} and {t.imgsz_step}")
+        if d.imgsz + t.imgsz_steps * t.imgsz_step > 4096:
+            bad("tune.imgsz_steps", f"the largest size tried, {d.imgsz + t.imgsz_steps * t.imgsz_step} px, is over 4096")
+        if not 0 <= t.imgsz_f1_margin < 1:
+            bad("tune.imgsz_f1_margin", f"must be in [0, 1), got {t.imgsz_f1_margin}")
         if d.epochs is not None and d.epochs < 1:
             bad("detector.epochs", f"must be at least 1 (or null), got {d.epochs}")
         for name, frac in (("detector", d.train_fraction_of_budget), ("posenet", self.posenet.train_fraction_of_budget)):

@@ -116,8 +116,8 @@ def _metrics(run) -> dict:
     rec = run.state.record
     m = {"validation": {"dataset": "work/render/val",
                         "detector": {k: rec("tune")["result"].get(k) for k in ("f1", "success_pct", "precision_pct",
-                                                                                "conf", "iou", "chosen",
-                                                                                "fit_f1", "committed_f1")},
+                                                                                "conf", "iou", "imgsz", "by_imgsz",
+                                                                                "chosen", "fit_f1", "committed_f1")},
                         "verifier": {**{k: rec("verifier")["result"].get(k) for k in ("threshold", "f1", "student_alone_f1")},
                                      "kept": kept_second_stages(run)["verifier"]},
                         "mask_net": {**{k: rec("mask_net")["result"].get(k) for k in ("crop_dice", "crop_dice_input")},

@@ -7,7 +7,7 @@ Stages, in order (each under its share of the budget, :mod:`flope.fit.budget`):
 
 1. ``render``   — training, validation and test renders of the plant (:mod:`flope.fit.renders`);
 2. ``detector`` — the student detector, fine-tuned from the committed one on the exact labels;
-3. ``tune``     — its score and NMS thresholds, by detection F1 on the validation render;
+3. ``tune``     — its input size and score and NMS thresholds, by detection F1 on the validation render;
 4. ``verifier`` — the second-stage verifier on the student's own candidates;
 5. ``mask_net`` — the second-stage mask net on the student's detections;
 6. ``posenet``  — one PoseNet, fine-tuned from the committed one;

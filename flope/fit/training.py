@@ -108,27 +108,57 @@ def run_detector(run, planned_s: float):
 
 
 # ----------------------------------------------------------------------------- thresholds
-def run_tune(run, planned_s: float):
+def tune_sizes(run) -> list[int]:
+    """The inference sizes the tune stage tries: the training size and ``imgsz_steps`` larger
+    ones, ``imgsz_step`` px apart (a student trained with scale augmentation finds flowers that
+    cover few pixels better on a larger input, at a cost in speed)."""
+    t, d = run.config.tune, run.config.detector
+    return [d.imgsz + k * t.imgsz_step for k in range(t.imgsz_steps + 1)]
+
+
+def pick_size(by_imgsz: dict[int, dict], margin: float) -> int:
+    """The smallest size whose validation F1 is within ``margin`` of the best one's."""
+    best = max(r["f1"] for r in by_imgsz.values())
+    return min(s for s, r in by_imgsz.items() if r["f1"] >= best - margin)
+
+
+def _tune_at(run, weights: Path, imgsz: int | None) -> tuple[dict, dict]:
     from ..detect.workflows import tune_student_thresholds
 
+    t0 = time.perf_counter()
+    t = tune_student_thresholds(set_folder(run.state.work, "val"), weights, backend="onnx", threads=run.threads,
+                                max_views=run.config.tune.max_views, imgsz=imgsz)
+    best = t["by_iou"][t["best_iou"]][t["best_conf"]]
+    return t, {"f1": _rnd(best["f1"]), "success_pct": _rnd(100 * best["success_rate"], 2),
+               "precision_pct": _rnd(100 * best["precision"], 2), "conf": _rnd(t["best_conf"]),
+               "iou": _rnd(t["best_iou"]), "ms_per_view": _rnd(1000 * (time.perf_counter() - t0) / max(1, t["views"]), 1)}
+
+
+def run_tune(run, planned_s: float):
     out = fresh_dir(run.state.work / "tune")
-    run.progress.timed("score and NMS thresholds on the validation render", planned_s)
-    tuned = {}
-    # the fitted student and, as the baseline it must beat, a copy of the committed one
-    for name, src in (("fit", run.state.work / "detector" / "detector.pt"), ("committed", DEFAULT_STUDENT)):
-        weights = copy_file(src, out / f"{name}.pt")
-        t = tune_student_thresholds(set_folder(run.state.work, "val"), weights, backend="onnx", threads=run.threads,
-                                    max_views=run.config.tune.max_views)
-        tuned[name] = (weights, t, t["by_iou"][t["best_iou"]][t["best_conf"]])
-    chosen = "fit" if tuned["fit"][2]["f1"] >= tuned["committed"][2]["f1"] else "committed"
-    weights, t, best = tuned[chosen]
-    final = copy_file(weights, out / "detector.pt")
-    result = {"conf": _rnd(t["best_conf"]), "iou": _rnd(t["best_iou"]), "f1": _rnd(best["f1"]),
-              "success_pct": _rnd(100 * best["success_rate"], 2), "precision_pct": _rnd(100 * best["precision"], 2),
-              "views": t.get("views"), "chosen": chosen, "fit_f1": _rnd(tuned["fit"][2]["f1"]),
-              "committed_f1": _rnd(tuned["committed"][2]["f1"])}
+    sizes = tune_sizes(run)
+    run.progress.timed(f"input size ({', '.join(map(str, sizes))} px) and score / NMS thresholds on the "
+                       "validation render", planned_s)
+    # the fitted student at each size and, as the baseline it must beat, the committed one at its own
+    by_imgsz, views = {}, None
+    for s in sizes:
+        t, by_imgsz[s] = _tune_at(run, copy_file(run.state.work / "detector" / "detector.pt", out / f"fit-{s}.pt"), s)
+        views = t.get("views")
+        run.progress.log(f"  tune at {s} px: val F1 {by_imgsz[s]['f1']:.3f} (success {by_imgsz[s]['success_pct']:.1f} %, "
+                         f"precision {by_imgsz[s]['precision_pct']:.1f} %), {by_imgsz[s]['ms_per_view']:.0f} ms per view")
+    size = pick_size(by_imgsz, run.config.tune.imgsz_f1_margin)
+    _, committed = _tune_at(run, copy_file(DEFAULT_STUDENT, out / "committed.pt"), None)
+    chosen = "fit" if by_imgsz[size]["f1"] >= committed["f1"] else "committed"
+    best = by_imgsz[size] if chosen == "fit" else committed
+    final = copy_file(out / (f"fit-{size}.pt" if chosen == "fit" else "committed.pt"), out / "detector.pt")
+    from ..detect.checkpoint import load_checkpoint
+
+    imgsz = int(load_checkpoint(final)["meta"].get("imgsz", size))
+    result = {**{k: best[k] for k in ("conf", "iou", "f1", "success_pct", "precision_pct")}, "imgsz": imgsz,
+              "train_imgsz": run.config.detector.imgsz, "by_imgsz": {str(s): r for s, r in by_imgsz.items()},
+              "views": views, "chosen": chosen, "fit_f1": by_imgsz[size]["f1"], "committed_f1": committed["f1"]}
     key = (f"val F1 {result['f1']:.3f} (success {result['success_pct']:.1f} %, precision "
-           f"{result['precision_pct']:.1f} %) at score {result['conf']:.2f}, NMS IoU {result['iou']:.2f}; "
+           f"{result['precision_pct']:.1f} %) at {imgsz} px, score {result['conf']:.2f}, NMS IoU {result['iou']:.2f}; "
            f"kept the {chosen} student (fit {result['fit_f1']:.3f}, committed {result['committed_f1']:.3f})")
     return [final], result, key
 
