@@ -1,6 +1,7 @@
 """End-to-end speed of the estimator P(I, D) at 1280×720 on this machine, per stage.
 
     python benchmarks/bench_estimator.py --dataset /work/data/heldout1 --views 30 [--detector W.pt] [--threads 1]
+    python benchmarks/bench_estimator.py --dataset runs/fit/work/render/test --models runs/fit
 
 Stages: detect (the student YOLO11n-seg on ONNX Runtime when its weights exist, else the exact
 teacher from the flower-id map, labelled as such), crop (rectified, masked crops), orient
@@ -9,7 +10,10 @@ world frame). Frames are loaded first, so JPEG/PNG decoding is not timed. Prints
 writes --out (JSON). The machine is shared: the median frame is reported beside the mean.
 With the student, also the streamed throughput (``Estimator.estimate_stream``: detection of the
 next frame on a second thread, overlapping the rest of this one) against the frame-by-frame
-loop timed right after it on the same frames.
+loop timed right after it on the same frames. With ``--models`` (a model folder, e.g. a
+``flope fit``'s), its estimator as ``Estimator.from_models`` builds it; when its detector runs
+at an input size other than its training size, the detect stage is also timed at the training
+size, interleaved on the same frames.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=30)
     ap.add_argument("--posenet", nargs="+", default=None, help="PoseNet model(s); several: an ensemble (default: the committed pair).")
     ap.add_argument("--detector", default=None, help="Student weights (default: the committed one, if any).")
+    ap.add_argument("--models", default=None, help="Model folder (models.json): its detector, second stages, "
+                    "PoseNet and estimator settings (instead of --detector / --posenet).")
     ap.add_argument("--backend", default="onnx", help="PoseNet backend: onnx or torch.")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--warmup", type=int, default=3)
@@ -48,13 +54,24 @@ def main() -> None:
 
     ds = BopDataset(args.dataset)
     views = [ds[i] for i in range(min(len(ds), args.views))]
-    est = Estimator.default(model=args.posenet or DEFAULT_MODELS, backend=args.backend, threads=args.threads)
     det_name = "student (YOLO11n-seg, ONNX Runtime)"
-    try:
-        from flope.detect.detector import FlowerDetector
+    from flope.detect.detector import FlowerDetector
 
-        det = FlowerDetector(args.detector, backend="onnx", threads=args.threads)
+    folder = None
+    if args.models:
+        from flope.models import read_model_folder
+
+        folder = read_model_folder(args.models)
+        est = Estimator.from_models(folder, backend=args.backend, threads=args.threads)
+        det = est.detector
         detect = lambda v: det.detect(v.rgb)  # noqa: E731
+        det_name += f" of {args.models} at {det.imgsz} px"
+    else:
+        est = Estimator.default(model=args.posenet or DEFAULT_MODELS, backend=args.backend, threads=args.threads)
+    try:
+        if folder is None:
+            det = FlowerDetector(args.detector, backend="onnx", threads=args.threads)
+            detect = lambda v: det.detect(v.rgb)  # noqa: E731
     except (FlopeError, FileNotFoundError, ImportError) as e:
         teacher = ExactTeacher()
         detect = teacher.label
@@ -142,7 +159,16 @@ def main() -> None:
             Path(args.out).write_text(json.dumps(res, indent=2))
             print(f"{label} (interleaved, same frames): {t_a:.1f} / {t_b:.1f} ms ({t_a / max(t_b, 1e-9):.2f}×)")
 
-        mk = lambda **kw: FlowerDetector(args.detector, backend="onnx", threads=args.threads, **kw)  # noqa: E731
+        if folder is not None:
+            mk = lambda **kw: folder.build_detector(threads=args.threads, **kw)  # noqa: E731
+            from flope.detect.checkpoint import load_checkpoint
+
+            train_imgsz = load_checkpoint(folder.detector.path)["meta"].get("train_imgsz")
+            if train_imgsz and int(train_imgsz) != det.imgsz:   # the input size the tune stage chose, against training's
+                vs(mk(imgsz=int(train_imgsz)), (f"imgsz_{det.imgsz}", f"imgsz_{int(train_imgsz)}"),
+                   f"detect at {det.imgsz} px (chosen) / {int(train_imgsz)} px (training size)")
+        else:
+            mk = lambda **kw: FlowerDetector(args.detector, backend="onnx", threads=args.threads, **kw)  # noqa: E731
         vs(mk(mask_refine=False, mask_net=None), ("refined", "raw_masks"),
            "detect with / without the mask refinement (guided filter or mask net)")
         if det.mask_net is not None:   # the mask net against the guided filter it replaces
