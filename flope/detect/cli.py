@@ -168,7 +168,7 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
                   compare_raw: bool = typer.Option(False, "--compare-raw", help="Also evaluate the student with its raw network masks (same run)."),
                   compare_verifier: bool = typer.Option(False, "--compare-verifier", help="Also evaluate the student alone, without the verifier (same run)."),
                   compare_mask_net: bool = typer.Option(False, "--compare-mask-net", help="Also evaluate the student without the mask net (the guided filter's masks; same run)."),
-                  tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's own score and NMS IoU thresholds (verifier off) by detection F1 on DATASET and store them in --weights (a copy outside the package).")) -> None:
+                  tune_conf: bool = typer.Option(False, "--tune-conf", help="Instead: pick the student's own score and NMS IoU thresholds (verifier off) by detection F1 on DATASET and store them in --weights (a copy outside the package); with --imgsz, at that input size, stored with them.")) -> None:
     """Teacher(s) and student side by side on a held-out dataset: table (+ OUT/detector_eval.json)."""
     from ..io_utils import write_text_atomic
     from .evaluate import dumps, format_report
@@ -183,7 +183,8 @@ def eval_detector(dataset: Path = typer.Argument(..., help="Held-out BOP dataset
             for c, r in by.items():
                 print(f"NMS IoU {iou:.2f}  conf {c:.2f}: success {r['success_rate']:.1%}  precision {r['precision']:.1%}  "
                       f"F1 {r['f1']:.3f}  error {r['detection_error_px']:.2f} px")
-        console.print(f"best conf {t['best_conf']:.2f}, NMS IoU {t['best_iou']:.2f}: stored in {weights}")
+        at = f" at {imgsz} px" if imgsz else ""
+        console.print(f"best conf {t['best_conf']:.2f}, NMS IoU {t['best_iou']:.2f}{at}: stored in {weights}")
         return
     from .workflows import evaluate_student
 
