@@ -332,7 +332,7 @@ def test_fit_end_to_end_killed_resumed_refused(tmp_path):
     # the fitted student was tuned at its training size and one larger (the smoke config); the
     # size kept is the one chosen, stored in its checkpoint and the folder
     by = {int(k): v for k, v in d["by_imgsz"].items()}
-    assert set(by) == {160, 224} and all(v["ms_per_view"] > 0 for v in by.values())
+    assert set(by) == {160, 224} and all(v["detect_ms"] > 0 for v in by.values())
     from flope.detect.checkpoint import load_checkpoint
     from flope.fit.training import pick_size
 

@@ -122,16 +122,34 @@ def pick_size(by_imgsz: dict[int, dict], margin: float) -> int:
     return min(s for s, r in by_imgsz.items() if r["f1"] >= best - margin)
 
 
+def detect_ms(weights: Path, dataset: Path, threads: int, views: int = 8) -> float:
+    """Median milliseconds of one ``detect`` (network, NMS, masks) of the checkpoint ``weights``
+    at its stored input size on the first ``views`` views of ``dataset``, after one warm-up."""
+    from ..dataset import BopDataset
+    from ..detect.detector import FlowerDetector
+
+    det = FlowerDetector(weights, backend="onnx", threads=threads, verifier=None, mask_net=None)
+    ds = BopDataset(dataset)
+    rgbs = [ds[i].rgb for i in range(min(len(ds), views))]
+    det.detect(rgbs[0])
+    ms = []
+    for rgb in rgbs:
+        t0 = time.perf_counter()
+        det.detect(rgb)
+        ms.append(1000 * (time.perf_counter() - t0))
+    return float(sorted(ms)[len(ms) // 2])
+
+
 def _tune_at(run, weights: Path, imgsz: int | None) -> tuple[dict, dict]:
     from ..detect.workflows import tune_student_thresholds
 
-    t0 = time.perf_counter()
-    t = tune_student_thresholds(set_folder(run.state.work, "val"), weights, backend="onnx", threads=run.threads,
+    val = set_folder(run.state.work, "val")
+    t = tune_student_thresholds(val, weights, backend="onnx", threads=run.threads,
                                 max_views=run.config.tune.max_views, imgsz=imgsz)
     best = t["by_iou"][t["best_iou"]][t["best_conf"]]
     return t, {"f1": _rnd(best["f1"]), "success_pct": _rnd(100 * best["success_rate"], 2),
                "precision_pct": _rnd(100 * best["precision"], 2), "conf": _rnd(t["best_conf"]),
-               "iou": _rnd(t["best_iou"]), "ms_per_view": _rnd(1000 * (time.perf_counter() - t0) / max(1, t["views"]), 1)}
+               "iou": _rnd(t["best_iou"]), "detect_ms": _rnd(detect_ms(weights, val, run.threads), 1)}
 
 
 def run_tune(run, planned_s: float):
@@ -145,7 +163,7 @@ def run_tune(run, planned_s: float):
         t, by_imgsz[s] = _tune_at(run, copy_file(run.state.work / "detector" / "detector.pt", out / f"fit-{s}.pt"), s)
         views = t.get("views")
         run.progress.log(f"  tune at {s} px: val F1 {by_imgsz[s]['f1']:.3f} (success {by_imgsz[s]['success_pct']:.1f} %, "
-                         f"precision {by_imgsz[s]['precision_pct']:.1f} %), {by_imgsz[s]['ms_per_view']:.0f} ms per view")
+                         f"precision {by_imgsz[s]['precision_pct']:.1f} %), detection {by_imgsz[s]['detect_ms']:.0f} ms per view")
     size = pick_size(by_imgsz, run.config.tune.imgsz_f1_margin)
     _, committed = _tune_at(run, copy_file(DEFAULT_STUDENT, out / "committed.pt"), None)
     chosen = "fit" if by_imgsz[size]["f1"] >= committed["f1"] else "committed"
