@@ -153,6 +153,8 @@ def _tune_at(run, weights: Path, imgsz: int | None) -> tuple[dict, dict]:
 
 
 def run_tune(run, planned_s: float):
+    from ..detect.checkpoint import load_checkpoint
+
     out = fresh_dir(run.state.work / "tune")
     sizes = tune_sizes(run)
     run.progress.timed(f"input size ({', '.join(map(str, sizes))} px) and score / NMS thresholds on the "
@@ -169,8 +171,6 @@ def run_tune(run, planned_s: float):
     chosen = "fit" if by_imgsz[size]["f1"] >= committed["f1"] else "committed"
     best = by_imgsz[size] if chosen == "fit" else committed
     final = copy_file(out / (f"fit-{size}.pt" if chosen == "fit" else "committed.pt"), out / "detector.pt")
-    from ..detect.checkpoint import load_checkpoint
-
     imgsz = int(load_checkpoint(final)["meta"].get("imgsz", size))
     result = {**{k: best[k] for k in ("conf", "iou", "f1", "success_pct", "precision_pct")}, "imgsz": imgsz,
               "train_imgsz": run.config.detector.imgsz, "by_imgsz": {str(s): r for s, r in by_imgsz.items()},
