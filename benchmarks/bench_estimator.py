@@ -68,14 +68,13 @@ def main() -> None:
         det_name += f" of {args.models} at {det.imgsz} px"
     else:
         est = Estimator.default(model=args.posenet or DEFAULT_MODELS, backend=args.backend, threads=args.threads)
-    try:
-        if folder is None:
+        try:
             det = FlowerDetector(args.detector, backend="onnx", threads=args.threads)
             detect = lambda v: det.detect(v.rgb)  # noqa: E731
-    except (FlopeError, FileNotFoundError, ImportError) as e:
-        teacher = ExactTeacher()
-        detect = teacher.label
-        det_name = f"exact teacher (no student: {str(e).splitlines()[0][:80]})"
+        except (FlopeError, FileNotFoundError, ImportError) as e:
+            teacher = ExactTeacher()
+            detect = teacher.label
+            det_name = f"exact teacher (no student: {str(e).splitlines()[0][:80]})"
     rows, dets = [], []
     for k, v in enumerate(views[: args.warmup] + views):
         t0 = time.perf_counter()

@@ -180,9 +180,10 @@ class FitConfig:
         if not 32 <= d.imgsz <= 4096 or d.imgsz % 32:
             bad("detector.imgsz", f"must be a multiple of 32 in 32..4096, got {d.imgsz}")
         t = self.tune
-        if t.imgsz_steps < 0 or (t.imgsz_steps and (t.imgsz_step < 32 or t.imgsz_step % 32)):
-            bad("tune.imgsz_step" if t.imgsz_steps >= 0 else "tune.imgsz_steps",
-                f"needs imgsz_steps >= 0 and imgsz_step a positive multiple of 32, got {t.imgsz_steps} and {t.imgsz_step}")
+        if t.imgsz_steps < 0:
+            bad("tune.imgsz_steps", f"must be at least 0, got {t.imgsz_steps}")
+        if t.imgsz_steps and (t.imgsz_step < 32 or t.imgsz_step % 32):
+            bad("tune.imgsz_step", f"must be a positive multiple of 32, got {t.imgsz_step}")
         if d.imgsz + t.imgsz_steps * t.imgsz_step > 4096:
             bad("tune.imgsz_steps", f"the largest size tried, {d.imgsz + t.imgsz_steps * t.imgsz_step} px, is over 4096")
         if not 0 <= t.imgsz_f1_margin < 1:
