@@ -46,12 +46,12 @@ class RenderSetsConfig:
 @dataclass
 class BudgetConfig:
     render: float = 0.17             # share of --hours for rendering the three sets
-    detector: float = 0.35           # share for the student detector's training
+    detector: float = 0.50           # share for the student detector's training (its F1 still rises with epochs)
     tune: float = 0.04               # share for its input size and score / NMS thresholds
-    verifier: float = 0.10           # share for the verifier
-    mask_net: float = 0.06           # share for the mask net
-    posenet: float = 0.18            # share for PoseNet
-    eval: float = 0.10               # share for Table I (new models and the committed ones)
+    verifier: float = 0.04           # share for the verifier (sized by views and epochs, not by its share)
+    mask_net: float = 0.03           # share for the mask net (likewise)
+    posenet: float = 0.17            # share for PoseNet
+    eval: float = 0.05               # share for Table I (new models and the committed ones)
 
     def shares(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
@@ -62,9 +62,9 @@ class DetectorFitConfig:
     imgsz: int = 576                 # training image size (long side), px; the tune stage picks the inference size
     batch: int = 0                   # images per batch (0: 8 on CPU, 32 on CUDA)
     epochs: Optional[int] = None     # fixed epochs (None: as many as the budget allows, Ultralytics time=)
-    train_fraction_of_budget: float = 0.85  # share of the stage's seconds given to Ultralytics' time=
+    train_fraction_of_budget: float = 0.90  # share of the stage's seconds given to Ultralytics' time=
     optimizer: str = "AdamW"         # Ultralytics optimizer (fine-tuning from the committed student)
-    lr: float = 0.0004               # initial learning rate (Ultralytics lr0)
+    lr: float = 0.0012               # initial learning rate (Ultralytics lr0)
     warmup_epochs: float = 0.3       # Ultralytics warm-up epochs
     close_mosaic: int = 2            # last epochs without mosaic augmentation
     cache: bool = True               # keep the resized training images in RAM
