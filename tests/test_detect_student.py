@@ -26,6 +26,9 @@ def synthetic_dataset(tmp_path_factory):
                                    empty_views=(4,))
 
 
+_THREADS: dict = {}   # torch threads seen by the ``trained`` run, and after it
+
+
 @pytest.fixture(scope="module")
 def trained(synthetic_dataset, tmp_path_factory):
     """A real Ultralytics training run: 6 images, one epoch, imgsz 96, offline, CPU."""
@@ -33,18 +36,31 @@ def trained(synthetic_dataset, tmp_path_factory):
 
     from flope.detect.train import train_detector
 
+    import torch
+    from ultralytics.utils.callbacks.base import default_callbacks
+
     out = tmp_path_factory.mktemp("train")
     real_connect = socket.socket.connect
+    seen = []   # torch threads as each epoch starts (Ultralytics alone: one fewer than the cores)
+
+    def record_threads(trainer):
+        seen.append(torch.get_num_threads())
 
     def no_network(self, *a, **k):  # any download attempt fails the test loudly
         raise AssertionError(f"network access attempted: {a}")
 
     socket.socket.connect = no_network
+    default_callbacks["on_train_epoch_start"].append(record_threads)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         ckpt = train_detector(synthetic_dataset, out, epochs=1, imgsz=96, batch=4, workers=0, device="cpu",
-                              mosaic=0.0, val_fraction=0.2)
+                              mosaic=0.0, val_fraction=0.2, threads=3)
+        _THREADS.update(seen=seen, after=torch.get_num_threads())
     finally:
         socket.socket.connect = real_connect
+        default_callbacks["on_train_epoch_start"].remove(record_threads)
+        torch.set_num_threads(threads_before)
     return ckpt
 
 
@@ -128,6 +144,9 @@ def test_tiny_training_run_offline(trained):
 
     args = yaml.safe_load((trained.parent / "ultralytics" / "args.yaml").read_text())
     assert args["nbs"] == args["batch"]
+    # flope's thread count during training (not Ultralytics' cores - 1); the caller's one after it
+    assert _THREADS["seen"] == [3] and _THREADS["after"] == 1
+    assert json.loads((trained.parent / "train.json").read_text())["cpu_threads"] == 3
 
 
 @pytest.mark.slow

@@ -61,7 +61,8 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
                    model: str = typer.Option("yolo11n-seg.yaml", help="Ultralytics model yaml."),
                    pretrained: Optional[Path] = typer.Option(None, help="Weights to start from: a local Ultralytics .pt or a flope detector checkpoint (e.g. the committed student)."),
                    device: Optional[str] = typer.Option(None, help="cpu / cuda / cuda:1; default: CUDA when available."),
-                   workers: int = typer.Option(2, help="Data-loader processes."), seed: int = typer.Option(0),
+                   workers: int = typer.Option(2, help="Data-loader processes (on CUDA; Ultralytics loads in its main process on the CPU)."), seed: int = typer.Option(0),
+                   threads: Optional[int] = typer.Option(None, help="Torch threads when training on the CPU (default: one per core, at most 8)."),
                    val_fraction: float = typer.Option(0.1, help="Share of DATASET's views kept for validation when --val is not given."),
                    hours: Optional[float] = typer.Option(None, help="Train for this wall time (h) instead of --epochs."),
                    close_mosaic: int = typer.Option(10, help="Final epochs without mosaic augmentation."),
@@ -75,7 +76,7 @@ def train_detector(dataset: Path = typer.Argument(..., help="Training BOP datase
     from .train import train_detector as train
 
     p = train(dataset, out, teacher=teacher, val_dataset=val, epochs=epochs, imgsz=imgsz, batch=batch, model=model,
-              pretrained=pretrained, device=device, workers=workers, seed=seed, val_fraction=val_fraction,
+              pretrained=pretrained, device=device, workers=workers, seed=seed, threads=threads, val_fraction=val_fraction,
               overwrite=overwrite, command=command_line(), close_mosaic=close_mosaic, nbs=nbs, extra_datasets=extra,
               **({"time": hours} if hours else {}), **({"cache": "ram"} if cache else {}),
               **({"optimizer": optimizer} if optimizer else {}), **({"lr0": lr} if lr is not None else {}),

@@ -35,6 +35,25 @@ def ultralytics_device(device: str | None) -> str:
     return d
 
 
+def cpu_training_threads(threads: int | None = None) -> int:
+    """Torch threads for training on the CPU: ``threads``, or one per core (at most 8).
+    Ultralytics alone trains on one core fewer than the machine has: 1 thread on 2 cores."""
+    import os
+
+    return max(1, int(threads)) if threads else max(1, min(8, os.cpu_count() or 1))
+
+
+def _set_cpu_threads(n: int):
+    """An Ultralytics ``on_train_start`` callback: ``n`` torch threads when training on the CPU
+    (its trainer has already set its own count when it picked the device)."""
+    def on_train_start(trainer) -> None:
+        import torch
+
+        if trainer.device.type == "cpu":
+            torch.set_num_threads(n)
+    return on_train_start
+
+
 def resolve_teacher(teacher) -> Teacher | TeacherLabels:
     """A teacher object from a name (``"exact"``, ``"grounded-sam"``), a labels folder, or an object."""
     if isinstance(teacher, (str, Path)):
@@ -71,7 +90,7 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
                    epochs: int = 60, imgsz: int = 640, batch: int = 16, model: str = "yolo11n-seg.yaml",
                    pretrained: str | Path | None = None, device: str | None = None, workers: int = 2, seed: int = 0,
                    val_fraction: float = 0.1, patience: int = 100, plots: bool = False, overwrite: bool = False,
-                   nbs: int | None = None, extra_datasets=(),
+                   nbs: int | None = None, extra_datasets=(), threads: int | None = None,
                    command: str | None = None, verbose: bool = False, **ultralytics_args) -> Path:
     """Train the student on ``dataset`` (path or BopDataset) labelled by ``teacher``; returns
     ``OUT/detector.pt``. ``ultralytics_args`` go to ``YOLO.train`` unchanged (e.g. ``mosaic=0.5``,
@@ -81,7 +100,9 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
     batch size; it accumulates gradients over ``nbs / batch`` batches per optimizer step (its
     default 64 gives only ~150 steps in 30 CPU epochs of 300 views at batch 16, far too few from
     scratch), so flope defaults it to ``batch``: one step per batch. ``extra_datasets``: more
-    training datasets (all their views train; see :func:`export_yolo_seg`)."""
+    training datasets (all their views train; see :func:`export_yolo_seg`). ``threads``: torch
+    threads on the CPU (None: one per core, :func:`cpu_training_threads`); the count before is
+    restored afterwards."""
     out = Path(out_dir).resolve()
     if (out / "detector.pt").exists() and not overwrite:
         raise OutputExistsError(f"{out / 'detector.pt'}: exists; pass overwrite=True (--overwrite)")
@@ -97,7 +118,11 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
     ultralytics_offline()
     from ultralytics import YOLO
 
+    import torch
+
     yolo = YOLO(model, task="segment", verbose=verbose)
+    n_threads = cpu_training_threads(threads)
+    yolo.add_callback("on_train_start", _set_cpu_threads(n_threads))
     args = dict(data=str(data_yaml), epochs=int(epochs), imgsz=int(imgsz), batch=int(batch),
                 device=ultralytics_device(device), workers=int(workers), seed=int(seed), amp=False, plots=plots,
                 project=str(out), name="ultralytics", exist_ok=True, patience=int(patience), verbose=verbose,
@@ -106,14 +131,18 @@ def train_detector(dataset, out_dir: str | Path, teacher="exact", val_dataset=No
         args["pretrained"] = str(_ultralytics_weights(pretrained, out))
     args.update(ultralytics_args)
     t1 = time.perf_counter()
-    metrics = yolo.train(**args)
+    threads_before = torch.get_num_threads()
+    try:
+        metrics = yolo.train(**args)
+    finally:
+        torch.set_num_threads(threads_before)
     t_train = time.perf_counter() - t1
     results = {}
     if metrics is not None and hasattr(metrics, "results_dict"):
         results = {k: float(v) for k, v in metrics.results_dict.items()}
     meta = {"imgsz": int(imgsz), "epochs": int(epochs), "model": str(model), "pretrained": str(pretrained) if pretrained else None,
             "dataset": dataset_root(ds), "extra_datasets": [str(e) for e in extra_datasets], "val_dataset": str(val_dataset) if val_dataset is not None else None,
-            "teacher": t.config(), "seed": int(seed), "nbs": int(nbs) if nbs else int(batch), "val_metrics": results, "command": command}
+            "teacher": t.config(), "seed": int(seed), "cpu_threads": n_threads, "nbs": int(nbs) if nbs else int(batch), "val_metrics": results, "command": command}
     ckpt_path = save_checkpoint(yolo.model, out / "detector.pt", meta=meta)
     write_json_atomic(out / "train.json", dict(meta, format="flope.detector_train/1", batch=int(batch),
                                                ultralytics_args={k: str(v) for k, v in ultralytics_args.items()},

@@ -95,7 +95,7 @@ def run_detector(run, planned_s: float):
         set_folder(run.state.work, "train"), out, teacher="exact", val_dataset=set_folder(run.state.work, "val"),
         epochs=epochs, imgsz=d.imgsz, batch=d.batch or (32 if cuda else 8), pretrained=d.start_from or DEFAULT_STUDENT,
         device="cuda" if cuda else "cpu", workers=d.loader_workers if d.loader_workers >= 0 else (8 if cuda else 2),
-        seed=run.config.seed, overwrite=True, command=run.command, optimizer=d.optimizer, lr0=d.lr,
+        seed=run.config.seed, threads=run.threads, overwrite=True, command=run.command, optimizer=d.optimizer, lr0=d.lr,
         warmup_epochs=d.warmup_epochs, close_mosaic=d.close_mosaic, amp=_amp(run), **extra)
     tj = read_json(out / "train.json")
     vm = tj.get("val_metrics") or {}
