@@ -17,6 +17,7 @@ second stages and PoseNet take an ``engine`` and nothing else changes.
 
 from __future__ import annotations
 
+import os
 import threading
 from pathlib import Path
 
@@ -26,6 +27,11 @@ from .errors import FlopeError
 
 ENGINES = ("onnxruntime", "openvino")
 PRECISIONS = ("default", "f32", "bf16")
+
+
+def default_cpu_threads() -> int:
+    """flope's default count of CPU threads or worker processes: one per core, at most 8."""
+    return max(1, min(8, os.cpu_count() or 1))
 
 
 def check_engine(engine: str) -> str:

@@ -38,9 +38,9 @@ def ultralytics_device(device: str | None) -> str:
 def cpu_training_threads(threads: int | None = None) -> int:
     """Torch threads for training on the CPU: ``threads``, or one per core (at most 8).
     Ultralytics alone trains on one core fewer than the machine has: 1 thread on 2 cores."""
-    import os
+    from ..runtime import default_cpu_threads
 
-    return max(1, int(threads)) if threads else max(1, min(8, os.cpu_count() or 1))
+    return max(1, int(threads)) if threads else default_cpu_threads()
 
 
 def _set_cpu_threads(n: int):

@@ -13,7 +13,6 @@ first set starts, so an interrupted stage resumes the same renders.
 
 from __future__ import annotations
 
-import os
 import statistics
 import time
 from dataclasses import replace
@@ -22,6 +21,7 @@ from typing import Optional
 
 from ..dataset import RenderConfig, render_dataset
 from ..io_utils import read_json
+from ..runtime import default_cpu_threads
 from .config import FitConfig, RenderSetsConfig
 from .progress import FitProgress
 
@@ -53,7 +53,7 @@ def evaluation_render_config(views: int, seed: int, width: int, height: int, wor
 
 
 def render_workers(cfg: RenderSetsConfig) -> int:
-    return cfg.workers if cfg.workers > 0 else max(1, min(8, os.cpu_count() or 1))
+    return cfg.workers if cfg.workers > 0 else default_cpu_threads()
 
 
 def set_folder(work: Path, name: str) -> Path:

@@ -22,13 +22,13 @@ stopped); other arguments into the same OUT are refused unless ``overwrite``.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 from ..errors import FlopeError
+from ..runtime import default_cpu_threads
 from .budget import planned_seconds, remaining_seconds
 from .config import STAGES, FitConfig
 from .evaluate import run_eval, run_write
@@ -116,7 +116,7 @@ def fit(scene: str | Path, out: str | Path, config: Optional[FitConfig] = None, 
     check_scene(scene, "SCENE", out)
     test_scene = check_scene(Path(test_scene), "--test-scene", out) if test_scene is not None else None
     device = resolve_device(config.device)
-    threads = config.threads or threads or max(1, min(8, os.cpu_count() or 1))
+    threads = config.threads or threads or default_cpu_threads()
     command = command or f"flope.fit.fit({str(scene)!r}, {str(out)!r})"
     state = FitState.open(out, fit_args(scene, test_scene, config), command, overwrite=overwrite)
     run = FitRun(state, scene, test_scene, config, device, threads, command, progress, render_runner)
